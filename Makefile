@@ -1,0 +1,35 @@
+# The README's two commands: `make demo` and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+# CPU build of torch that lies on this kind of machine (pyproject keeps torch>=2.3 for users).
+TORCH_PIN ?= torch==2.13.0
+STAMP := $(VENV)/.installed
+
+.PHONY: venv test demo lint datasets clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --upgrade pip
+	$(PY) -m pip install "$(TORCH_PIN)"
+	$(PY) -m pip install -e ".[test,ray,stats]"
+	touch $(STAMP)
+
+# pytest exits 5 when it collected no test: that is a failure here, not a pass.
+test: $(STAMP)
+	$(PY) -m pytest $(PYTEST_ARGS); rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; exit 1; fi; exit $$rc
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check sb3_active tests benchmarks
+
+demo: $(STAMP)
+	$(VENV)/bin/sb3-active run zoo_configs/demo.yml
+
+datasets: $(STAMP)
+	bash benchmarks/make_datasets.sh
+
+clean:
+	rm -rf $(VENV) .pytest_cache

@@ -1,0 +1,67 @@
+"""Building the Gymnasium environment a dataset belongs to, with the same wrappers."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+from gymnasium.envs.registration import EnvSpec
+from gymnasium.wrappers import FlattenObservation
+
+
+def _register_robotics() -> None:
+    """Make gymnasium-robotics' envs (PointMaze, ...) known to ``gym.make``."""
+    try:
+        import gymnasium_robotics  # noqa: F401
+
+        gym.register_envs(gymnasium_robotics)
+    except ImportError:  # pragma: no cover - gymnasium-robotics is a dependency
+        pass
+
+
+class FixedResetSeed(gym.Wrapper):
+    """Every ``reset()`` without an explicit seed resets with the same ``seed``.
+
+    This is the paper's downstream task: the initial state is fixed, so a
+    deterministic policy has exactly one return. An explicit ``reset(seed=s)``
+    still wins.
+    """
+
+    def __init__(self, env: gym.Env, seed: int) -> None:
+        super().__init__(env)
+        self.fixed_seed = int(seed)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        return self.env.reset(seed=self.fixed_seed if seed is None else seed, options=options)
+
+
+def needs_flattening(space: gym.Space) -> bool:
+    """Whether observations of ``space`` must pass through ``FlattenObservation`` for an MLP."""
+    return isinstance(space, (gym.spaces.Dict, gym.spaces.Tuple))
+
+
+def make_env(
+    env: str | EnvSpec,
+    flatten: bool | None = None,
+    fixed_reset_seed: int | None = None,
+    render_mode: str | None = None,
+    **kwargs: Any,
+) -> gym.Env:
+    """``gym.make`` plus the wrappers sb3-active's policies expect.
+
+    :param env: env id or spec (e.g. a Minari dataset's ``env_spec``)
+    :param flatten: wrap in ``FlattenObservation``; ``None`` = when the observation
+        space is a ``Dict``/``Tuple`` (same rule the data layer uses for the dataset)
+    :param fixed_reset_seed: see ``FixedResetSeed``; ``None`` = stochastic starts
+    """
+    _register_robotics()
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
+    made = gym.make(env, **kwargs)
+    if flatten is None:
+        flatten = needs_flattening(made.observation_space)
+    if flatten:
+        made = FlattenObservation(made)
+    if fixed_reset_seed is not None:
+        made = FixedResetSeed(made, fixed_reset_seed)
+    return made
