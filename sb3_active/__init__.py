@@ -1,2 +1,53 @@
-"""sb3-active: offline-to-online RL with active policy selection for stable-baselines3."""
+"""sb3-active: offline-to-online RL with active policy selection for stable-baselines3.
+
+Public names are imported lazily, so ``import sb3_active.strategies`` (pure numpy)
+does not pay for torch, and ``from sb3_active import IQL`` works as usual.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
 __version__ = "0.1.0"
+
+# public name -> module that defines it
+_EXPORTS: dict[str, str] = {
+    # data layer
+    "OfflineData": "sb3_active.data",
+    "load_dataset": "sb3_active.data",
+    "collect": "sb3_active.data",
+    "random_policy_value": "sb3_active.data",
+    "fill_replay_buffer": "sb3_active.data",
+    "make_env": "sb3_active.data",
+    # offline algorithms
+    "TD3BC": "sb3_active.offline",
+    "ReBRAC": "sb3_active.offline",
+    "IQL": "sb3_active.offline",
+    "CQL": "sb3_active.offline",
+    "CalQL": "sb3_active.offline",
+    "AWAC": "sb3_active.offline",
+    "pretrain": "sb3_active.offline",
+    # selection core
+    "forecast": "sb3_active.forecast",
+    "make_rule": "sb3_active.strategies",
+    "CurveBank": "sb3_active.bank",
+    "replay": "sb3_active.bank",
+    # online stage
+    "ActiveO2O": "sb3_active.active",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'sb3_active' has no attribute '{name}'")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)
