@@ -11,8 +11,13 @@ from gymnasium.wrappers import FlattenObservation
 
 def _register_robotics() -> None:
     """Make gymnasium-robotics' envs (PointMaze, ...) known to ``gym.make``."""
+    import contextlib
+    import io
+
     try:
-        import gymnasium_robotics  # noqa: F401
+        # gymnasium-robotics prints a notice about Adroit envs on import; keep our stdout clean.
+        with contextlib.redirect_stdout(io.StringIO()):
+            import gymnasium_robotics
 
         gym.register_envs(gymnasium_robotics)
     except ImportError:  # pragma: no cover - gymnasium-robotics is a dependency

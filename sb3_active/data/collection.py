@@ -1,0 +1,277 @@
+"""Making real local Minari datasets by rolling out a behaviour policy.
+
+``collect`` steps a Gymnasium env with a behaviour policy (uniformly random, an
+SB3 checkpoint, or any callable) and writes the episodes with Minari's
+``create_dataset_from_buffers`` — the entry point that does not need jax. The
+result is an ordinary local Minari dataset: ``minari.load_dataset`` and
+``minari list local`` see it.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from sb3_active.data.envs import _register_robotics, needs_flattening
+from sb3_active.data.errors import DatasetError
+
+PolicySpec = str | os.PathLike | Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass
+class BehaviorPolicy:
+    """A behaviour policy mapping a *flattened* observation ``(obs_dim,)`` to an action ``(act_dim,)``."""
+
+    act: Callable[[np.ndarray], np.ndarray]
+    description: str
+
+
+def _sb3_algorithm_for(path: Path):
+    """The SB3 / sb3-contrib algorithm class a checkpoint was saved from."""
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    import sb3_contrib
+    import stable_baselines3
+
+    data, _, _ = load_from_zip_file(path, device="cpu", load_data=True, custom_objects=None)
+    policy_class = data.get("policy_class") if data else None
+    module = getattr(policy_class, "__module__", "") or ""
+    # e.g. "stable_baselines3.sac.policies" -> "SAC"
+    parts = module.split(".")
+    if len(parts) >= 2:
+        package = {"stable_baselines3": stable_baselines3, "sb3_contrib": sb3_contrib}.get(parts[0])
+        if package is not None:
+            for name in dir(package):
+                cls = getattr(package, name)
+                if isinstance(cls, type) and name.lower() == parts[1].replace("_", ""):
+                    return cls
+    raise DatasetError(
+        f"Cannot tell which SB3 algorithm saved '{path}' (policy class {policy_class}). "
+        "Fix: pass a callable policy, e.g. policy=SAC.load(path).predict wrapped in a lambda."
+    )
+
+
+def make_behavior_policy(
+    policy: PolicySpec,
+    action_space: spaces.Box,
+    seed: int = 0,
+    deterministic: bool = False,
+    action_noise: float = 0.0,
+) -> BehaviorPolicy:
+    """Resolve ``policy`` into a ``BehaviorPolicy``.
+
+    :param policy: ``"random"`` (uniform over the action space), a path to an SB3
+        checkpoint ``.zip`` (its ``predict``, stochastic unless ``deterministic``),
+        or a callable ``obs -> action``
+    :param action_noise: std of Gaussian noise added to every action, as a fraction of
+        half the action range; the noisy action is clipped to the action space
+    """
+    rng = np.random.default_rng(seed)
+    low, high = action_space.low.astype(np.float64), action_space.high.astype(np.float64)
+    if isinstance(policy, str) and policy == "random":
+        action_space.seed(seed)
+
+        def base(obs: np.ndarray) -> np.ndarray:
+            return action_space.sample()
+
+        description = "uniform random"
+    elif callable(policy):
+        base = policy
+        description = f"callable {getattr(policy, '__qualname__', type(policy).__name__)}"
+    else:
+        path = Path(policy).expanduser()
+        if not path.is_file():
+            raise DatasetError(
+                f"Behaviour policy '{policy}' is neither 'random', a callable, nor an existing file. "
+                "Fix: pass 'random' or the path of an SB3 checkpoint (.zip)."
+            )
+        algo = _sb3_algorithm_for(path)
+        model = algo.load(path, device="cpu")
+        model.set_random_seed(seed)
+
+        def base(obs: np.ndarray) -> np.ndarray:
+            action, _ = model.predict(obs, deterministic=deterministic)
+            return action
+
+        mode = "deterministic" if deterministic else "stochastic"
+        description = f"{algo.__name__} checkpoint {path.name} ({mode})"
+
+    if action_noise < 0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        action = np.asarray(base(obs), dtype=np.float64).reshape(action_space.shape)
+        if action_noise > 0:
+            action = action + rng.normal(0.0, action_noise * (high - low) / 2.0, size=action.shape)
+        return np.clip(action, low, high).astype(action_space.dtype)
+
+    if action_noise > 0:
+        description += f" + Gaussian noise {action_noise}"
+    return BehaviorPolicy(act=act, description=description)
+
+
+def _stack(space: gym.Space, items: list[Any]) -> Any:
+    """Stack per-step samples of ``space`` into the batch layout Minari stores."""
+    if isinstance(space, spaces.Dict):
+        return {key: _stack(sub, [x[key] for x in items]) for key, sub in space.spaces.items()}
+    if isinstance(space, spaces.Tuple):
+        return tuple(_stack(sub, [x[i] for x in items]) for i, sub in enumerate(space.spaces))
+    return np.stack([np.asarray(x) for x in items])
+
+
+def dataset_exists(dataset_id: str) -> bool:
+    """Whether a local Minari dataset with this id exists."""
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    return (get_dataset_path(dataset_id) / "data" / "metadata.json").is_file()
+
+
+def collect(
+    env_id: str,
+    policy: PolicySpec = "random",
+    n_steps: int = 10_000,
+    dataset_id: str | None = None,
+    seed: int = 0,
+    deterministic: bool = False,
+    action_noise: float = 0.0,
+    overwrite: bool = False,
+    progress_bar: bool = False,
+    eval_env_id: str | None = None,
+    max_episode_steps: int | None = None,
+    ref_episodes: int = 10,
+    description: str | None = None,
+    author: str = "sb3-active",
+) -> str:
+    """Roll out a behaviour policy and write a local Minari dataset.
+
+    Episode ``e`` is reset with seed ``seed + e`` (recorded in the episode's
+    metadata, so it can be re-simulated). The last episode is cut at ``n_steps``
+    and marked truncated. The dataset metadata records the behaviour policy, its
+    mean episode return (over complete episodes) and ``ref_min_score``, the mean
+    return of a uniformly random policy measured with fixed seeds.
+
+    :param env_id: Gymnasium id, e.g. ``"Hopper-v5"``, ``"PointMaze_UMazeDense-v3"``
+    :param policy: ``"random"``, an SB3 checkpoint path, or a callable taking the
+        flattened observation ``(obs_dim,)`` and returning an action ``(act_dim,)``
+    :param n_steps: number of transitions to record
+    :param dataset_id: Minari id to write, e.g. ``"sb3active/hopper/medium-v0"``
+    :param overwrite: replace an existing dataset with the same id
+    :return: the dataset id
+    """
+    import minari
+    from minari import create_dataset_from_buffers as _create
+    from tqdm.auto import tqdm
+
+    from sb3_active.data.reference import random_policy_value
+
+    if dataset_id is None:
+        raise ValueError("collect needs a dataset_id, e.g. 'sb3active/hopper/medium-v0'")
+    if n_steps < 1:
+        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    try:
+        minari.dataset.minari_dataset.parse_dataset_id(dataset_id)
+    except Exception as exc:  # noqa: BLE001
+        raise DatasetError(
+            f"'{dataset_id}' is not a valid Minari dataset id ({exc}). "
+            "Fix: use '<namespace>/<env>/<level>-v<version>', e.g. 'sb3active/hopper/medium-v0'."
+        ) from exc
+    if dataset_exists(dataset_id):
+        if not overwrite:
+            raise DatasetError(
+                f"Dataset '{dataset_id}' already exists locally. "
+                "Fix: choose another id, or pass overwrite=True (CLI: --overwrite) to replace it."
+            )
+        minari.delete_dataset(dataset_id)
+
+    _register_robotics()
+    make_kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    env = gym.make(env_id, **make_kwargs)
+    if not isinstance(env.action_space, spaces.Box):
+        raise DatasetError(f"Env '{env_id}' has a non-continuous action space {env.action_space}.")
+    flatten = needs_flattening(env.observation_space)
+    behavior = make_behavior_policy(policy, env.action_space, seed, deterministic, action_noise)
+
+    def policy_input(obs: Any) -> np.ndarray:
+        return spaces.flatten(env.observation_space, obs) if flatten else np.asarray(obs)
+
+    from minari.data_collector import EpisodeBuffer
+
+    buffers: list[EpisodeBuffer] = []
+    complete_returns: list[float] = []
+    steps_done = 0
+    bar = tqdm(total=n_steps, desc=f"collect {dataset_id}", unit="step", disable=not progress_bar)
+    try:
+        while steps_done < n_steps:
+            episode_seed = seed + len(buffers)
+            obs, _ = env.reset(seed=episode_seed)
+            observations, actions, rewards, terms, truncs = [obs], [], [], [], []
+            terminated = truncated = False
+            while not (terminated or truncated) and steps_done < n_steps:
+                action = behavior.act(policy_input(obs))
+                obs, reward, terminated, truncated, _ = env.step(action)
+                observations.append(obs)
+                actions.append(action)
+                rewards.append(float(reward))
+                terms.append(bool(terminated))
+                truncs.append(bool(truncated))
+                steps_done += 1
+                bar.update(1)
+            complete = terminated or truncated
+            if not complete:  # cut by the step budget: a time-limit-like truncation
+                truncs[-1] = True
+            else:
+                complete_returns.append(float(np.sum(rewards)))
+            buffers.append(
+                EpisodeBuffer(
+                    id=len(buffers),
+                    seed=episode_seed,
+                    observations=_stack(env.observation_space, observations),
+                    actions=np.stack(actions),
+                    rewards=rewards,
+                    terminations=terms,
+                    truncations=truncs,
+                )
+            )
+    finally:
+        bar.close()
+        env.close()
+
+    all_returns = [float(np.sum(b.rewards)) for b in buffers]
+    mean_return = float(np.mean(complete_returns)) if complete_returns else float(np.mean(all_returns))
+    ref_min = random_policy_value(eval_env_id or env_id, n_episodes=ref_episodes, seed=0)
+    with warnings.catch_warnings():
+        # Minari nags about code_permalink / author_email, which a local dataset does not need.
+        warnings.filterwarnings("ignore", message=r".*(code_permalink|author_email).*", category=UserWarning)
+        _create(
+            dataset_id=dataset_id,
+            buffer=buffers,
+            env=env.spec,
+            eval_env=eval_env_id or env.spec,
+            algorithm_name=behavior.description,
+            author=author,
+            description=description or f"{behavior.description} on {env_id}, {n_steps} steps, seed {seed}",
+        )
+    from minari.dataset.minari_storage import MinariStorage
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    storage = MinariStorage.read(get_dataset_path(dataset_id) / "data")
+    storage.update_metadata(
+        {
+            "behavior_policy": behavior.description,
+            "behavior_mean_return": mean_return,
+            "behavior_complete_episodes": len(complete_returns),
+            "collection_seed": int(seed),
+            "ref_min_score": float(ref_min),
+            "ref_min_score_episodes": int(ref_episodes),
+            "observation_flattened_for_policy": bool(flatten),
+        }
+    )
+    return dataset_id
