@@ -1,0 +1,475 @@
+"""Selection rules: which lineage to fine-tune next (SPEC §3), in pure numpy.
+
+A rule never sees a model: it sees a :class:`SelectionState` (per-lineage value
+lists, the best estimate so far and where it was found, iterations spent and
+total, an RNG) and answers with a lineage index. The same rule therefore runs
+live on SB3 models (``sb3_active.active``), replays exactly on a recorded curve
+bank (``sb3_active.bank.replay``) and runs on thousands of synthetic banks.
+
+The loop, shared by the live run and by replay::
+
+    while state.iterations_spent < state.n_iterations and (i := rule.select(state)) is not None:
+        value = ...  # fine-tune lineage i once and evaluate it (rule.fine_tunes),
+                     # or evaluate lineage i's pretrained policy only (not rule.fine_tunes)
+        state.record(i, value, fine_tuned=rule.fine_tunes)
+    lineage, iteration = rule.returned(state)
+
+Iteration ``j`` of a lineage is its policy after ``j`` fine-tuning iterations
+(``j = 0``: the pretrained policy). Every rule is deterministic given the state's
+seed, and ties always break toward the lowest lineage index.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from typing import Any, ClassVar
+
+import numpy as np
+
+from sb3_active.forecast import Forecast, forecast, forecast_horizon
+
+__all__ = [
+    "RULES",
+    "ActiveRule",
+    "BestRule",
+    "FineTuneAllRule",
+    "FineTuneSingleRule",
+    "RandomRule",
+    "SelectionRule",
+    "SelectionState",
+    "UCBRule",
+    "make_rule",
+]
+
+_STATE_VERSION = 1
+
+
+class SelectionState:
+    """Everything a selection rule may look at; mutable, JSON round-trip.
+
+    :param n_lineages: number ``K`` of candidate lineages
+    :param n_iterations: number ``N`` of fine-tuning iterations the budget pays for
+        (``budget // (train_steps + eval_steps)``)
+    :param pseudo_value: ``v_R``, the value of a uniformly random policy, used as the
+        two pseudo-estimates that start every lineage's forecast list
+    :param seed: seed of :attr:`rng`, the only source of randomness of the rules
+
+    Attributes:
+
+    * ``values[i]``: estimates of π¹ⁱ, π²ⁱ, … from lineage ``i``'s fine-tuning
+      iterations, oldest first (no pseudo-estimates)
+    * ``pretrained_values[i]``: estimate of π⁰ⁱ if it was evaluated, else ``None``
+    * ``iterations_spent``: fine-tuning iterations so far (``j`` of SPEC §2)
+    * ``history``: every record in order, as ``[lineage, iteration, value]``
+    * ``rng``: ``np.random.Generator`` (its state is serialised)
+    * ``memo``: JSON-able memory a rule needs between calls (e.g. fts's lineage)
+    """
+
+    def __init__(self, n_lineages: int, n_iterations: int, pseudo_value: float, seed: int = 0) -> None:
+        if int(n_lineages) != n_lineages or n_lineages < 1:
+            raise ValueError(f"n_lineages must be an integer >= 1, got {n_lineages!r}.")
+        if int(n_iterations) != n_iterations or n_iterations < 0:
+            raise ValueError(f"n_iterations must be an integer >= 0, got {n_iterations!r}.")
+        if not math.isfinite(float(pseudo_value)):
+            raise ValueError(
+                f"pseudo_value (v_R, the random policy's value) must be finite, got {pseudo_value!r}."
+            )
+        self.n_iterations = int(n_iterations)
+        self.pseudo_value = float(pseudo_value)
+        self.seed = int(seed)
+        self.values: list[list[float]] = [[] for _ in range(int(n_lineages))]
+        self.pretrained_values: list[float | None] = [None] * int(n_lineages)
+        self.iterations_spent = 0
+        self.history: list[list[float | int]] = []
+        self.rng = np.random.default_rng(self.seed)
+        self.memo: dict[str, Any] = {}
+        self._best: tuple[float, int, int] | None = None
+
+    @property
+    def n_lineages(self) -> int:
+        """Number ``K`` of lineages."""
+        return len(self.values)
+
+    @property
+    def best(self) -> tuple[float, int, int] | None:
+        """``(value, lineage, iteration)`` of the highest estimate so far (ties: the earliest
+        found wins), over fine-tuned and evaluated pretrained policies; ``None`` before any record."""
+        return self._best
+
+    @property
+    def iterations_left(self) -> int:
+        """Fine-tuning iterations the budget still pays for (``N − j``)."""
+        return self.n_iterations - self.iterations_spent
+
+    def forecast_values(self, lineage: int) -> list[float]:
+        """The list ``V`` of SPEC §2 for ``lineage``: ``[v_R, v_R]`` then its fine-tuned estimates."""
+        return [self.pseudo_value, self.pseudo_value, *self.values[lineage]]
+
+    def record(self, lineage: int, value: float, fine_tuned: bool = True) -> None:
+        """Record the estimate of a newly evaluated policy.
+
+        :param lineage: lineage index in ``[0, K)``
+        :param value: its value estimate (finite)
+        :param fine_tuned: ``True``: the lineage's newest policy was fine-tuned once and then
+            evaluated (one iteration spent); ``False``: its pretrained policy π⁰ was evaluated
+            (no iteration spent, at most once per lineage)
+        """
+        if int(lineage) != lineage or not 0 <= lineage < self.n_lineages:
+            raise ValueError(f"lineage must be an index in [0, {self.n_lineages}), got {lineage!r}.")
+        lineage = int(lineage)
+        value = float(value)
+        if not math.isfinite(value):
+            raise ValueError(
+                f"the value estimate of lineage {lineage} is {value}; evaluations must return finite values "
+                "(check the environment's rewards and the evaluation episode count)."
+            )
+        if fine_tuned:
+            if self.iterations_spent >= self.n_iterations:
+                raise ValueError(
+                    f"all {self.n_iterations} fine-tuning iterations are spent; record() was called once too often."
+                )
+            self.values[lineage].append(value)
+            self.iterations_spent += 1
+            iteration = len(self.values[lineage])
+        else:
+            if self.pretrained_values[lineage] is not None:
+                raise ValueError(f"the pretrained policy of lineage {lineage} was already evaluated.")
+            self.pretrained_values[lineage] = value
+            iteration = 0
+        self.history.append([lineage, iteration, value])
+        if self._best is None or value > self._best[0]:
+            self._best = (value, lineage, iteration)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able snapshot (``json.dumps`` works on it); :meth:`from_dict` restores it exactly."""
+        return {
+            "version": _STATE_VERSION,
+            "n_lineages": self.n_lineages,
+            "n_iterations": self.n_iterations,
+            "pseudo_value": self.pseudo_value,
+            "seed": self.seed,
+            "values": [list(v) for v in self.values],
+            "pretrained_values": list(self.pretrained_values),
+            "iterations_spent": self.iterations_spent,
+            "history": [list(h) for h in self.history],
+            "best": None if self._best is None else list(self._best),
+            "rng": _jsonable(self.rng.bit_generator.state),
+            "memo": _jsonable(self.memo),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SelectionState:
+        """Inverse of :meth:`to_dict`."""
+        version = data.get("version")
+        if version != _STATE_VERSION:
+            raise ValueError(
+                f"selection state version {version!r} is not supported (this library reads version "
+                f"{_STATE_VERSION}); re-create the run with this version of sb3-active."
+            )
+        state = cls(data["n_lineages"], data["n_iterations"], data["pseudo_value"], data["seed"])
+        state.values = [[float(x) for x in v] for v in data["values"]]
+        state.pretrained_values = [None if x is None else float(x) for x in data["pretrained_values"]]
+        state.iterations_spent = int(data["iterations_spent"])
+        state.history = [[int(h[0]), int(h[1]), float(h[2])] for h in data["history"]]
+        best = data["best"]
+        state._best = None if best is None else (float(best[0]), int(best[1]), int(best[2]))
+        rng_state = data["rng"]
+        bit_generator = getattr(np.random, rng_state["bit_generator"])()
+        bit_generator.state = rng_state
+        state.rng = np.random.Generator(bit_generator)
+        state.memo = dict(data["memo"])
+        return state
+
+
+def _jsonable(obj: Any) -> Any:
+    """Plain Python containers and scalars (numpy scalars/arrays converted)."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def _first_argmin(scores: list[float]) -> int:
+    """Index of the smallest score; ties (and only ties) go to the lowest index."""
+    best_i = 0
+    for i, s in enumerate(scores):
+        if s < scores[best_i]:
+            best_i = i
+    return best_i
+
+
+def _first_argmax(scores: list[float]) -> int:
+    return _first_argmin([-s for s in scores])
+
+
+class SelectionRule:
+    """Base class of the selection rules.
+
+    Rules are stateless apart from their parameters: everything that changes during a
+    run lives in the :class:`SelectionState` (including ``state.memo``), so that a run
+    can be saved and resumed anywhere.
+
+    :cvar name: the name the rule is registered under in :data:`RULES`
+    :cvar fine_tunes: ``True``: a selection is one fine-tuning iteration (cost
+        ``train_steps + eval_steps``); ``False``: a selection evaluates the lineage's
+        pretrained policy only (cost ``eval_steps``)
+    :ivar last_info: diagnostics of the last :meth:`select` call: ``chosen_by`` (e.g.
+        ``"init"``, ``"score"``, ``"round-robin"``) and, for forecast-based rules, every
+        lineage's ``forecast_mean``, ``forecast_scale`` (``inf`` = maximally uncertain) and ``score``
+    """
+
+    name: ClassVar[str] = ""
+    fine_tunes: ClassVar[bool] = True
+
+    def __init__(self) -> None:
+        self.last_info: dict[str, Any] = {}
+
+    def select(self, state: SelectionState) -> int | None:
+        """The lineage to spend the next iteration on, or ``None`` to spend no more budget."""
+        raise NotImplementedError
+
+    def returned(self, state: SelectionState) -> tuple[int, int]:
+        """``(lineage, iteration)`` of the policy the procedure returns (default: the best estimate)."""
+        if state.best is None:
+            raise ValueError(
+                f"rule {self.name!r} evaluated no policy, so it has nothing to return; the budget must pay "
+                f"for at least {max(1, self.min_iterations(state.n_lineages))} iteration(s)."
+            )
+        return state.best[1], state.best[2]
+
+    def min_iterations(self, n_lineages: int) -> int:
+        """Fine-tuning iterations the rule needs at least (check it before spending any budget)."""
+        return n_lineages if self.fine_tunes else 0
+
+    def get_params(self) -> dict[str, Any]:
+        """The rule's parameters, as ``make_rule(rule.name, **rule.get_params())`` takes them."""
+        return {k: getattr(self, k) for k in _init_params(type(self))}
+
+    def __repr__(self) -> str:
+        params = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
+        return f"{type(self).__name__}({params})"
+
+
+def _check_window(window: int) -> int:
+    if isinstance(window, bool) or int(window) != window or window < 3:
+        raise ValueError(
+            f"window must be an integer >= 3 (a line plus one residual degree of freedom), got {window!r}."
+        )
+    return int(window)
+
+
+class _ForecastRule(SelectionRule):
+    """Common part of the forecast-based rules: one initialisation iteration per lineage, in
+    index order, then a score computed from every lineage's forecast at horizon ``min(w, N − j)``."""
+
+    def __init__(self, window: int = 3) -> None:
+        super().__init__()
+        self.window = _check_window(window)
+
+    def forecasts(self, state: SelectionState) -> list[Forecast]:
+        """Every lineage's forecast at the current horizon ``δ = min(w, N − j)``."""
+        horizon = forecast_horizon(self.window, state.n_iterations, state.iterations_spent)
+        return [forecast(state.forecast_values(i), self.window, horizon) for i in range(state.n_lineages)]
+
+    def scores(self, state: SelectionState, forecasts: list[Forecast]) -> list[float]:
+        """Per-lineage score; the rule picks the lowest (ties: lowest index)."""
+        raise NotImplementedError
+
+    def select(self, state: SelectionState) -> int | None:
+        if state.iterations_spent >= state.n_iterations:
+            self.last_info = {"chosen_by": "budget-spent"}
+            return None
+        fcs = self.forecasts(state)
+        info: dict[str, Any] = {
+            "horizon": forecast_horizon(self.window, state.n_iterations, state.iterations_spent),
+            "v_star": None if state.best is None else state.best[0],
+            "forecast_mean": [f.mean for f in fcs],
+            "forecast_scale": [f.scale for f in fcs],
+        }
+        fresh = [i for i in range(state.n_lineages) if not state.values[i]]
+        if fresh:
+            choice = fresh[0]
+            info["chosen_by"] = "init"
+        else:
+            scores = self.scores(state, fcs)
+            choice = _first_argmin(scores)
+            info["score"] = scores
+            info["chosen_by"] = "score"
+        self.last_info = info
+        return choice
+
+
+def required_scale(v_star: float, fc: Forecast) -> float:
+    """``(v* − ṽ) / s̃``: how many prediction standard errors lineage's forecast is below ``v*``
+    (negative: above). A maximally uncertain forecast (``s̃ = inf``) needs 0."""
+    if math.isinf(fc.scale):
+        return 0.0
+    return (v_star - fc.mean) / fc.scale
+
+
+class ActiveRule(_ForecastRule):
+    """The paper's method, "auto-calibrated UCB" (SPEC §3).
+
+    One initialisation iteration per lineage in index order (the pretrained policies are
+    never evaluated on their own), then fine-tune ``argmin_i (v* − ṽⁱ) / s̃ⁱ``: the lineage
+    whose prediction interval needs the smallest scale to reach the best estimate so far
+    ``v*``. No exploration constant.
+
+    :param window: window ``w`` of the local-linear forecast (≥ 3)
+    """
+
+    name = "active"
+
+    def scores(self, state: SelectionState, forecasts: list[Forecast]) -> list[float]:
+        assert state.best is not None
+        v_star = state.best[0]
+        return [required_scale(v_star, f) for f in forecasts]
+
+
+class UCBRule(_ForecastRule):
+    """Plain UCB on the forecast: one initialisation iteration per lineage, then
+    ``argmax_i ṽⁱ + c·s̃ⁱ`` with a fixed exploration constant ``c`` (the paper's first form).
+
+    :param c: exploration constant (≥ 0)
+    :param window: window ``w`` of the local-linear forecast (≥ 3)
+    """
+
+    name = "ucb"
+
+    def __init__(self, c: float = 1.0, window: int = 3) -> None:
+        super().__init__(window)
+        if not math.isfinite(float(c)) or c < 0:
+            raise ValueError(f"c (the exploration constant) must be finite and >= 0, got {c!r}.")
+        self.c = float(c)
+
+    def scores(self, state: SelectionState, forecasts: list[Forecast]) -> list[float]:
+        ucb = []
+        for f in forecasts:
+            if math.isinf(f.scale):
+                ucb.append(math.inf if self.c > 0 else f.mean)
+            else:
+                ucb.append(f.mean + self.c * f.scale)
+        return [-u for u in ucb]  # lowest score = highest bound
+
+
+class FineTuneAllRule(SelectionRule):
+    """fta (fine-tune all): the budget split equally, round-robin in index order, over every
+    lineage; return the best estimate overall."""
+
+    name = "fta"
+
+    def select(self, state: SelectionState) -> int | None:
+        if state.iterations_spent >= state.n_iterations:
+            return None
+        counts = [len(v) for v in state.values]
+        self.last_info = {"chosen_by": "round-robin"}
+        return _first_argmin([float(c) for c in counts])
+
+
+class FineTuneSingleRule(SelectionRule):
+    """fts (fine-tune single): one lineage drawn uniformly at random (from the state's RNG,
+    kept in ``state.memo["fts_lineage"]``) gets the whole budget; return the best of its lineage."""
+
+    name = "fts"
+
+    def min_iterations(self, n_lineages: int) -> int:
+        return 1
+
+    def _lineage(self, state: SelectionState) -> int:
+        if "fts_lineage" not in state.memo:
+            state.memo["fts_lineage"] = int(state.rng.integers(state.n_lineages))
+        return int(state.memo["fts_lineage"])
+
+    def select(self, state: SelectionState) -> int | None:
+        if state.iterations_spent >= state.n_iterations:
+            return None
+        self.last_info = {"chosen_by": "single"}
+        return self._lineage(state)
+
+    def returned(self, state: SelectionState) -> tuple[int, int]:
+        lineage = self._lineage(state)
+        values = state.values[lineage]
+        if not values:
+            return super().returned(state)
+        return lineage, _first_argmax(values) + 1
+
+
+class BestRule(SelectionRule):
+    """best: evaluate every pretrained policy once, in index order (each evaluation charged to
+    the budget), no fine-tuning; return the pretrained policy with the highest estimate."""
+
+    name = "best"
+    fine_tunes = False
+
+    def select(self, state: SelectionState) -> int | None:
+        for i, v in enumerate(state.pretrained_values):
+            if v is None:
+                self.last_info = {"chosen_by": "evaluate-pretrained"}
+                return i
+        self.last_info = {"chosen_by": "done"}
+        return None
+
+
+class RandomRule(SelectionRule):
+    """random: a pretrained policy drawn uniformly at random (from the state's RNG, kept in
+    ``state.memo["random_lineage"]``), no fine-tuning, no evaluation, no budget spent."""
+
+    name = "random"
+    fine_tunes = False
+
+    def _lineage(self, state: SelectionState) -> int:
+        if "random_lineage" not in state.memo:
+            state.memo["random_lineage"] = int(state.rng.integers(state.n_lineages))
+        return int(state.memo["random_lineage"])
+
+    def select(self, state: SelectionState) -> int | None:
+        self._lineage(state)
+        self.last_info = {"chosen_by": "random"}
+        return None
+
+    def returned(self, state: SelectionState) -> tuple[int, int]:
+        return self._lineage(state), 0
+
+
+#: Every rule by name, as configs spell it (``rule: active``).
+RULES: dict[str, type[SelectionRule]] = {
+    cls.name: cls
+    for cls in (ActiveRule, UCBRule, FineTuneAllRule, FineTuneSingleRule, BestRule, RandomRule)
+}
+
+
+def _init_params(cls: type) -> list[str]:
+    sig = inspect.signature(cls.__init__)
+    return [p for p in sig.parameters if p != "self"]
+
+
+def make_rule(name: str | SelectionRule, **params: Any) -> SelectionRule:
+    """Build a rule by name, e.g. ``make_rule("active", window=5)``.
+
+    :param name: a key of :data:`RULES` (case-insensitive), or a rule instance (returned as is,
+        ``params`` must then be empty)
+    :param params: the rule's parameters
+    :raises ValueError: unknown name (lists the valid ones) or unknown parameter (lists the rule's)
+    """
+    if isinstance(name, SelectionRule):
+        if params:
+            raise ValueError(f"make_rule got a rule instance {name!r} and parameters {sorted(params)}; pass one.")
+        return name
+    key = str(name).lower()
+    if key not in RULES:
+        raise ValueError(f"unknown selection rule {name!r}; valid rules: {', '.join(sorted(RULES))}.")
+    cls = RULES[key]
+    valid = _init_params(cls)
+    unknown = sorted(set(params) - set(valid))
+    if unknown:
+        raise ValueError(
+            f"selection rule {key!r} has no parameter(s) {', '.join(unknown)}; "
+            f"valid parameters: {', '.join(valid) if valid else 'none'}."
+        )
+    return cls(**params)

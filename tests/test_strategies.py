@@ -1,0 +1,273 @@
+"""Selection rules and their state (SPEC §3)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from sb3_active.forecast import forecast
+from sb3_active.strategies import (
+    RULES,
+    ActiveRule,
+    SelectionRule,
+    SelectionState,
+    make_rule,
+)
+
+
+def run_loop(
+    rule: SelectionRule, curves: np.ndarray, n_iterations: int, seed: int = 0, state: SelectionState | None = None
+) -> tuple[SelectionState, list[int]]:
+    """The contract's loop on a (K, N+1) array of values (column 0: pretrained)."""
+    if state is None:
+        state = SelectionState(curves.shape[0], n_iterations, pseudo_value=0.0, seed=seed)
+    choices = []
+    while state.iterations_spent < state.n_iterations and (i := rule.select(state)) is not None:
+        value = curves[i, len(state.values[i]) + 1] if rule.fine_tunes else curves[i, 0]
+        state.record(i, value, fine_tuned=rule.fine_tunes)
+        choices.append(i)
+    return state, choices
+
+
+def random_curves(k: int, n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    slopes = rng.normal(0.0, 1.0, size=(k, 1))
+    return np.cumsum(np.full((k, n + 1), slopes) + rng.normal(0, 1.0, size=(k, n + 1)), axis=1)
+
+
+# --------------------------------------------------------------------- state
+
+
+def test_state_record_and_best_ties_earliest() -> None:
+    state = SelectionState(3, 5, pseudo_value=-1.0)
+    assert state.best is None and state.iterations_left == 5
+    state.record(1, 2.0)
+    state.record(0, 2.0)  # tie: the earliest found (lineage 1) stays
+    state.record(2, 1.0, fine_tuned=False)
+    assert state.best == (2.0, 1, 1)
+    assert state.values == [[2.0], [2.0], []]
+    assert state.pretrained_values == [None, None, 1.0]
+    assert state.iterations_spent == 2  # pretrained evaluations spend no iteration
+    state.record(2, 3.0)
+    assert state.best == (3.0, 2, 1)
+    assert state.forecast_values(2) == [-1.0, -1.0, 3.0]
+    assert state.history == [[1, 1, 2.0], [0, 1, 2.0], [2, 0, 1.0], [2, 1, 3.0]]
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda s: s.record(3, 1.0), "lineage must be an index"),
+        (lambda s: s.record(-1, 1.0), "lineage must be an index"),
+        (lambda s: s.record(0, float("nan")), "finite"),
+        (lambda s: s.record(0, float("-inf")), "finite"),
+    ],
+)
+def test_state_rejects_bad_records(call, match: str) -> None:
+    state = SelectionState(3, 2, pseudo_value=0.0)
+    with pytest.raises(ValueError, match=match):
+        call(state)
+
+
+def test_state_rejects_overspending_and_double_pretrained_evaluation() -> None:
+    state = SelectionState(2, 1, pseudo_value=0.0)
+    state.record(0, 1.0)
+    with pytest.raises(ValueError, match="spent"):
+        state.record(1, 1.0)
+    state.record(1, 0.5, fine_tuned=False)
+    with pytest.raises(ValueError, match="already evaluated"):
+        state.record(1, 0.5, fine_tuned=False)
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [((0, 3, 0.0), "n_lineages"), ((2, -1, 0.0), "n_iterations"), ((2, 3, float("nan")), "pseudo_value")],
+)
+def test_state_rejects_bad_construction(args: tuple, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        SelectionState(*args)
+
+
+@pytest.mark.parametrize("name", sorted(RULES))
+def test_json_round_trip_resumes_exactly(name: str) -> None:
+    curves = random_curves(5, 30, seed=3)
+    rule = make_rule(name)
+    full, full_choices = run_loop(rule, curves, 30, seed=11)
+
+    partial = SelectionState(5, 30, pseudo_value=0.0, seed=11)
+    first = []
+    while partial.iterations_spent < 12 and (i := rule.select(partial)) is not None:
+        value = curves[i, len(partial.values[i]) + 1] if rule.fine_tunes else curves[i, 0]
+        partial.record(i, value, fine_tuned=rule.fine_tunes)
+        first.append(i)
+    blob = json.dumps(partial.to_dict())
+    resumed = SelectionState.from_dict(json.loads(blob))
+    assert resumed.to_dict() == partial.to_dict()
+    resumed, rest = run_loop(make_rule(name), curves, 30, state=resumed)
+    assert first + rest == full_choices
+    assert resumed.to_dict() == full.to_dict()
+    assert rule.returned(resumed) == rule.returned(full)
+    # the RNG continues identically after the round trip
+    assert resumed.rng.random() == full.rng.random()
+
+
+def test_from_dict_rejects_other_versions() -> None:
+    d = SelectionState(2, 3, 0.0).to_dict()
+    d["version"] = 99
+    with pytest.raises(ValueError, match="version"):
+        SelectionState.from_dict(d)
+
+
+# --------------------------------------------------------------------- active
+
+
+def test_active_initialises_in_index_order_then_scores() -> None:
+    k, n = 4, 20
+    curves = random_curves(k, n, seed=0)
+    rule = make_rule("active")
+    state = SelectionState(k, n, pseudo_value=0.0)
+    for expected in range(k):
+        assert rule.select(state) == expected
+        assert rule.last_info["chosen_by"] == "init"
+        state.record(expected, curves[expected, 1])
+    for _ in range(n - k):
+        i = rule.select(state)
+        assert rule.last_info["chosen_by"] == "score"
+        # recompute the paper's criterion by hand, with the shared horizon min(w, N - j)
+        horizon = min(3, n - state.iterations_spent)
+        assert rule.last_info["horizon"] == horizon
+        v_star = max(max(v) for v in state.values)
+        scores = []
+        for lineage in range(k):
+            fc = forecast([0.0, 0.0, *state.values[lineage]], 3, horizon)
+            scores.append(0.0 if math.isinf(fc.scale) else (v_star - fc.mean) / fc.scale)
+            assert rule.last_info["forecast_mean"][lineage] == fc.mean
+            assert rule.last_info["forecast_scale"][lineage] == fc.scale
+        assert scores == pytest.approx(rule.last_info["score"])
+        assert i == int(np.argmin(scores))
+        state.record(i, curves[i, len(state.values[i]) + 1])
+    assert rule.select(state) is None
+
+
+def test_active_never_evaluates_pretrained_and_prefers_a_rising_lineage() -> None:
+    # lineage 1 rises steadily, lineage 0 and 2 are flat noise below it
+    n = 15
+    curves = np.zeros((3, n + 1))
+    curves[0] = [0.0] + [1.0, 1.2, 0.9] * 5
+    curves[1] = np.arange(n + 1, dtype=float) * 0.5
+    curves[2] = [0.0] + [0.3, 0.1, 0.2] * 5
+    state, choices = run_loop(make_rule("active"), curves, n)
+    assert choices[:3] == [0, 1, 2]
+    assert choices.count(1) >= n - 6
+    assert all(v is None for v in state.pretrained_values)
+    assert make_rule("active").returned(state)[0] == 1
+
+
+def test_active_ties_break_to_the_lowest_index() -> None:
+    curves = np.tile(np.array([0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]), (3, 1))  # identical lineages
+    _, choices = run_loop(make_rule("active"), curves, 7)
+    rule = make_rule("active")
+    state = SelectionState(3, 7, 0.0)
+    for i in range(3):
+        state.record(i, 1.0)
+    assert rule.select(state) == 0
+    assert choices[:4] == [0, 1, 2, 0]
+
+
+def test_rules_are_reproducible_from_the_seed() -> None:
+    curves = random_curves(6, 40, seed=5)
+    for name in RULES:
+        a = run_loop(make_rule(name), curves, 40, seed=1)
+        b = run_loop(make_rule(name), curves, 40, seed=1)
+        assert a[1] == b[1] and make_rule(name).returned(a[0]) == make_rule(name).returned(b[0])
+    # the random baselines do depend on the seed
+    picks = {make_rule("fts").returned(run_loop(make_rule("fts"), curves, 5, seed=s)[0])[0] for s in range(20)}
+    assert len(picks) > 1
+
+
+# --------------------------------------------------------------------- the other rules
+
+
+def test_ucb_c_zero_is_greedy_and_large_c_explores() -> None:
+    curves = random_curves(4, 30, seed=2)
+    state, _ = run_loop(make_rule("ucb", c=0.0), curves, 4)  # init only
+    state.n_iterations = 5
+    rule = make_rule("ucb", c=0.0)
+    i = rule.select(state)
+    means = rule.last_info["forecast_mean"]
+    assert i == int(np.argmax(means))
+    rule = make_rule("ucb", c=1e6)
+    assert rule.select(state) == int(np.argmax(rule.last_info["forecast_scale"]))
+
+
+def test_fta_is_round_robin() -> None:
+    _, choices = run_loop(make_rule("fta"), random_curves(3, 8, 0), 8)
+    assert choices == [0, 1, 2, 0, 1, 2, 0, 1]
+
+
+def test_fts_spends_everything_on_one_lineage_and_returns_its_best() -> None:
+    curves = random_curves(5, 10, seed=4)
+    rule = make_rule("fts")
+    state, choices = run_loop(rule, curves, 10, seed=7)
+    lineage = state.memo["fts_lineage"]
+    assert choices == [lineage] * 10
+    assert rule.returned(state) == (lineage, int(np.argmax(curves[lineage, 1:])) + 1)
+
+
+def test_best_evaluates_each_pretrained_once_and_returns_the_highest() -> None:
+    curves = np.array([[1.0, 9.0], [3.0, 0.0], [3.0, 0.0], [-1.0, 0.0]])
+    rule = make_rule("best")
+    assert rule.fine_tunes is False
+    state, choices = run_loop(rule, curves, 1)
+    assert choices == [0, 1, 2, 3]
+    assert state.iterations_spent == 0 and state.values == [[], [], [], []]
+    assert rule.returned(state) == (1, 0)  # tie with lineage 2: lowest index
+
+
+def test_random_spends_nothing() -> None:
+    rule = make_rule("random")
+    state, choices = run_loop(rule, random_curves(4, 5, 0), 5, seed=3)
+    assert choices == [] and state.history == []
+    lineage, iteration = rule.returned(state)
+    assert iteration == 0 and rule.returned(state) == (lineage, 0)  # stable across calls
+    assert lineage == int(np.random.default_rng(3).integers(4))
+
+
+def test_returned_without_any_evaluation_raises() -> None:
+    with pytest.raises(ValueError, match="at least 3"):
+        make_rule("active").returned(SelectionState(3, 0, 0.0))
+
+
+# --------------------------------------------------------------------- registry
+
+
+def test_registry_and_make_rule() -> None:
+    assert {"active", "ucb", "fta", "fts", "best", "random"} <= set(RULES)
+    rule = make_rule("Active", window=5)
+    assert isinstance(rule, ActiveRule) and rule.window == 5 and rule.name == "active"
+    assert make_rule(rule) is rule
+    assert make_rule("ucb", c=2.0).get_params() == {"c": 2.0, "window": 3}
+    for name, cls in RULES.items():
+        assert cls.name == name
+        again = make_rule(name, **make_rule(name).get_params())
+        assert repr(again) == repr(make_rule(name))
+    assert make_rule("active").min_iterations(4) == 4
+    assert make_rule("best").min_iterations(4) == 0
+
+
+@pytest.mark.parametrize(
+    "name, params, match",
+    [
+        ("actvie", {}, "valid rules: .*active"),
+        ("active", {"c": 1.0}, "no parameter.*c.*valid parameters: window"),
+        ("fta", {"window": 3}, "valid parameters: none"),
+        ("active", {"window": 2}, "window must be an integer >= 3"),
+        ("ucb", {"c": -1.0}, "c .*>= 0"),
+    ],
+)
+def test_make_rule_errors(name: str, params: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        make_rule(name, **params)
