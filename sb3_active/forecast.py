@@ -100,7 +100,9 @@ def forecast(values: Sequence[float] | np.ndarray, window: int, horizon: int) ->
     if v.size == 0:
         raise ValueError("forecast() needs at least one value; start a lineage with V = [v_R, v_R].")
     if not np.all(np.isfinite(v)):
-        raise ValueError(f"forecast() got non-finite values {v.tolist()}; every value estimate must be finite.")
+        raise ValueError(
+            f"forecast() got non-finite values {v.tolist()}; every value estimate must be finite."
+        )
     if int(window) != window or window < 1:
         raise ValueError(f"window must be an integer >= 1, got {window!r}.")
     if int(horizon) != horizon or horizon < 0:

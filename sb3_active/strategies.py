@@ -439,8 +439,7 @@ class RandomRule(SelectionRule):
 
 #: Every rule by name, as configs spell it (``rule: active``).
 RULES: dict[str, type[SelectionRule]] = {
-    cls.name: cls
-    for cls in (ActiveRule, UCBRule, FineTuneAllRule, FineTuneSingleRule, BestRule, RandomRule)
+    cls.name: cls for cls in (ActiveRule, UCBRule, FineTuneAllRule, FineTuneSingleRule, BestRule, RandomRule)
 }
 
 
@@ -459,7 +458,9 @@ def make_rule(name: str | SelectionRule, **params: Any) -> SelectionRule:
     """
     if isinstance(name, SelectionRule):
         if params:
-            raise ValueError(f"make_rule got a rule instance {name!r} and parameters {sorted(params)}; pass one.")
+            raise ValueError(
+                f"make_rule got a rule instance {name!r} and parameters {sorted(params)}; pass one."
+            )
         return name
     key = str(name).lower()
     if key not in RULES:

@@ -19,7 +19,11 @@ from sb3_active.strategies import (
 
 
 def run_loop(
-    rule: SelectionRule, curves: np.ndarray, n_iterations: int, seed: int = 0, state: SelectionState | None = None
+    rule: SelectionRule,
+    curves: np.ndarray,
+    n_iterations: int,
+    seed: int = 0,
+    state: SelectionState | None = None,
 ) -> tuple[SelectionState, list[int]]:
     """The contract's loop on a (K, N+1) array of values (column 0: pretrained)."""
     if state is None:
@@ -184,7 +188,9 @@ def test_rules_are_reproducible_from_the_seed() -> None:
         b = run_loop(make_rule(name), curves, 40, seed=1)
         assert a[1] == b[1] and make_rule(name).returned(a[0]) == make_rule(name).returned(b[0])
     # the random baselines do depend on the seed
-    picks = {make_rule("fts").returned(run_loop(make_rule("fts"), curves, 5, seed=s)[0])[0] for s in range(20)}
+    picks = {
+        make_rule("fts").returned(run_loop(make_rule("fts"), curves, 5, seed=s)[0])[0] for s in range(20)
+    }
     assert len(picks) > 1
 
 
