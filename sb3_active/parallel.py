@@ -1,0 +1,193 @@
+"""Independent jobs (pretraining a candidate, recording one lineage of a curve bank) in parallel.
+
+Two backends run the same job function on the same arguments:
+
+* ``"local"`` (default): worker processes on this machine, a
+  ``concurrent.futures.ProcessPoolExecutor`` with the ``spawn`` start method (no
+  fork of a process holding torch threads); ``workers=0`` runs the jobs one by one
+  in this process (debugging).
+* ``"ray"``: Ray tasks, on the cluster at ``address`` (``ray.init(address=...)``)
+  or on a local Ray instance started for the purpose. Every node needs sb3-active
+  installed and the run directory (and the Minari datasets) on a shared filesystem.
+
+Results are the same on both backends for the same seeds: every job runs with the
+same number of torch threads (``threads_per_job``, default 1) and the same
+environment variables (``MINARI_DATASETS_PATH`` is forwarded), and a job's result
+depends only on its arguments, never on which worker ran it or in what order.
+"""
+
+from __future__ import annotations
+
+import os
+import traceback
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from typing import Any
+
+import multiprocessing
+
+__all__ = ["BACKENDS", "JobError", "Job", "default_workers", "run_jobs"]
+
+BACKENDS = ("local", "ray")
+
+#: environment variables a job sees exactly as the driver does
+FORWARDED_ENV = ("MINARI_DATASETS_PATH", "SB3ACTIVE_CACHE_DIR", "PYTHONHASHSEED")
+
+
+class JobError(RuntimeError):
+    """A job raised; the message names the job and carries the worker's traceback."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One unit of work: ``function(**kwargs)``, ``function`` a module-level (picklable) function.
+
+    :param name: shown in progress bars and error messages
+    """
+
+    name: str
+    function: Callable[..., Any]
+    kwargs: dict[str, Any]
+
+
+def default_workers(n_jobs: int) -> int:
+    """Worker processes to use for ``n_jobs`` jobs: one per CPU core this process may use, at most ``n_jobs``."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(n_jobs, cores))
+
+
+def _environment() -> dict[str, str]:
+    return {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}
+
+
+def _run_job(function: Callable[..., Any], kwargs: dict[str, Any], threads: int, env: dict[str, str]) -> Any:
+    """What every worker executes: same threads, same environment, then the job."""
+    os.environ.update(env)
+    import torch
+
+    torch.set_num_threads(threads)
+    try:
+        return function(**kwargs)
+    except BaseException as exc:
+        # keep the worker's traceback: exceptions cross process boundaries without it
+        raise JobError(f"{type(exc).__name__}: {exc}\n--- worker traceback ---\n{traceback.format_exc()}") from None
+
+
+def run_jobs(
+    jobs: Sequence[Job],
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    threads_per_job: int = 1,
+    on_result: Callable[[int, Any], None] | None = None,
+) -> list[Any]:
+    """Run independent jobs and return their results in job order.
+
+    :param jobs: the jobs
+    :param backend: ``"local"`` (worker processes) or ``"ray"``
+    :param workers: parallel workers (local: processes; ``0`` = in this process;
+        ray without ``address``: CPUs of the local instance). Default: :func:`default_workers`
+    :param address: Ray cluster address (``"auto"``, ``"ray://host:10001"``, ...); ``None`` = a local instance
+    :param threads_per_job: torch threads inside each job (the same on every backend, for identical results)
+    :param on_result: called as ``on_result(job_index, result)`` in the driver as each job finishes
+        (in completion order), e.g. to save it at once (resumable) or advance a progress bar
+    :raises JobError: when a job fails (the others are cancelled); names the job
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"Unknown backend {backend!r}. Allowed: {', '.join(BACKENDS)}")
+    if workers is not None and workers < 0:
+        raise ValueError(f"workers must be >= 0, got {workers}")
+    results: list[Any] = [None] * len(jobs)
+    if not jobs:
+        return results
+    env = _environment()
+
+    def finished(index: int, value: Any) -> None:
+        results[index] = value
+        if on_result is not None:
+            on_result(index, value)
+
+    if backend == "ray":
+        _run_ray(jobs, workers, address, threads_per_job, env, finished)
+        return results
+    n_workers = default_workers(len(jobs)) if workers is None else workers
+    if n_workers == 0:
+        for i, job in enumerate(jobs):
+            try:
+                value = _run_job(job.function, job.kwargs, threads_per_job, env)
+            except JobError as exc:
+                raise JobError(f"job '{job.name}' failed: {exc}") from None
+            finished(i, value)
+        return results
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(n_workers, len(jobs)), mp_context=context) as pool:
+        futures = {
+            pool.submit(_run_job, job.function, job.kwargs, threads_per_job, env): i for i, job in enumerate(jobs)
+        }
+        pending = set(futures)
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for future in sorted(done, key=futures.__getitem__):
+                    i = futures[future]
+                    try:
+                        value = future.result()
+                    except JobError as exc:
+                        raise JobError(f"job '{jobs[i].name}' failed: {exc}") from None
+                    except Exception as exc:  # e.g. BrokenProcessPool: the worker died
+                        raise JobError(f"job '{jobs[i].name}' failed: {type(exc).__name__}: {exc}") from None
+                    finished(i, value)
+        except BaseException:
+            for future in pending:
+                future.cancel()
+            raise
+    return results
+
+
+def _run_ray(
+    jobs: Sequence[Job],
+    workers: int | None,
+    address: str | None,
+    threads: int,
+    env: dict[str, str],
+    finished: Callable[[int, Any], None],
+) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise ImportError(
+            "--backend ray needs Ray: pip install 'sb3-active[ray]' (or use the default --backend local)"
+        ) from None
+    if not ray.is_initialized():
+        if address is not None:
+            ray.init(address=address, runtime_env={"env_vars": env}, log_to_driver=False)
+        else:
+            n_cpus = default_workers(len(jobs)) if not workers else workers
+            ray.init(
+                num_cpus=n_cpus,
+                include_dashboard=False,
+                runtime_env={"env_vars": env},
+                log_to_driver=False,
+            )
+    remote = ray.remote(num_cpus=1, max_retries=0)(_run_job)
+    refs = {remote.remote(job.function, job.kwargs, threads, env): i for i, job in enumerate(jobs)}
+    pending = list(refs)
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                i = refs[ref]
+                try:
+                    value = ray.get(ref)
+                except Exception as exc:
+                    cause = getattr(exc, "cause", None) or exc
+                    raise JobError(f"job '{jobs[i].name}' failed on Ray: {cause}") from None
+                finished(i, value)
+    except BaseException:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        raise

@@ -1,0 +1,813 @@
+"""Experiment configs in rl-baselines3-zoo's YAML dialect.
+
+One file holds one or more experiments; each top-level key is an experiment name::
+
+    hopper-medium:                         # experiment name (``sb3-active run FILE -n hopper-medium``)
+      env_id: Hopper-v5
+      dataset:
+        id: sb3active/hopper/medium-v0     # a Minari id (local, or remote with ``download: true``)
+        collect:                           # recipe used only when the dataset is missing
+          policy: $SB3ACTIVE_BEHAVIOR_DIR/Hopper-v5/medium.zip   # "random", a checkpoint, or train: {...}
+          n_steps: !!float 1e5
+      candidates:                          # every entry is expanded as a Cartesian product
+        - algo: [awac, iql, calql, rebrac]
+          hyperparams:                     # fixed hyperparameters, as in rl-zoo
+            policy_kwargs: "dict(net_arch=[256, 256])"
+          grid:                            # one axis per key; "default" = the algorithm's default,
+            batch_size: [default, x0.5]    #   "x0.5" = half of it, a number = that value,
+            learning_rate: [default, x0.5] #   "lin_3e-4" = a linear schedule from 3e-4 to 0
+      pretrain_steps: !!float 2e5          # offline gradient steps per candidate
+      budget: !!float 1e6                  # online transitions, training + evaluation
+      train_steps: 4000                    # training transitions per iteration
+      eval_steps: 1000                     # evaluation transitions per iteration
+      rule: active
+      rule_kwargs: {window: 3}
+      seeds: [0, 1, 2, 3]                  # independent repetitions of the whole experiment
+
+The loader mirrors rl-zoo's habits: ``!!float 1e6`` for scientific notation (plain
+``1e6`` is also read as a number, YAML 1.2 style), ``policy_kwargs`` as a Python
+string (parsed with a restricted evaluator: literals, ``dict(...)`` and ``nn.<Activation>``
+only, never ``eval``), ``lin_<value>`` for linear schedules, ``noise_type`` /
+``noise_std`` for Gaussian action noise. Every key is validated; a mistake raises one
+:class:`ConfigError` naming the file, the key and the allowed values, before anything
+is trained.
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import inspect
+import itertools
+import json
+import os
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+__all__ = [
+    "CandidateSpec",
+    "CollectRecipe",
+    "ConfigError",
+    "DatasetSpec",
+    "ExperimentConfig",
+    "algorithm_registry",
+    "build_model",
+    "load_config",
+    "load_configs",
+    "parse_policy_kwargs",
+]
+
+#: rules known to the selection core; checked against ``sb3_active.strategies.RULES`` when it exists
+_RULE_FALLBACK = ("active", "ucb", "fta", "fts", "best", "random")
+
+
+class ConfigError(ValueError):
+    """A config file cannot be used; the message names the file, the key and the allowed values."""
+
+
+# ---------------------------------------------------------------------------- YAML loading
+class _ZooLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that also reads ``1e6`` / ``3e-4`` (no dot) as floats, like YAML 1.2."""
+
+
+_ZooLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(
+        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+        |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+        |\.[0-9_]+(?:[eE][-+][0-9]+)?
+        |[-+]?\.(?:inf|Inf|INF)
+        |\.(?:nan|NaN|NAN))$""",
+        re.VERBOSE,
+    ),
+    list("-+0123456789."),
+)
+
+
+# ---------------------------------------------------------------------------- policy_kwargs
+def _activation_names() -> dict[str, Any]:
+    from torch import nn
+
+    names = ("ReLU", "Tanh", "ELU", "LeakyReLU", "SiLU", "GELU", "Mish", "Sigmoid", "Identity", "Softplus")
+    table: dict[str, Any] = {}
+    for prefix in ("nn.", "th.nn.", "torch.nn."):
+        for name in names:
+            table[prefix + name] = getattr(nn, name)
+    for prefix in ("th.optim.", "torch.optim.", "optim."):
+        for name in ("Adam", "AdamW", "RMSprop", "SGD"):
+            from torch import optim
+
+            table[prefix + name] = getattr(optim, name)
+    return table
+
+
+def _dotted(node: ast.AST) -> str | None:
+    if isinstance(node, ast.Name):
+        return node.id
+    if isinstance(node, ast.Attribute):
+        base = _dotted(node.value)
+        return None if base is None else f"{base}.{node.attr}"
+    return None
+
+
+def parse_policy_kwargs(text: str) -> dict[str, Any]:
+    """Evaluate an rl-zoo ``policy_kwargs`` string safely.
+
+    Accepted: Python literals (numbers, strings, lists, tuples, dicts, ``True``/``False``/``None``),
+    ``dict(key=value, ...)`` and names of torch activations / optimizers written as
+    ``nn.ReLU``, ``th.nn.Tanh``, ``torch.optim.AdamW`` ... Anything else (other calls,
+    attribute access, arithmetic beyond a unary minus) is refused.
+
+    :param text: e.g. ``"dict(net_arch=[256, 256], activation_fn=nn.ReLU)"``
+    :return: the keyword dict
+    :raises ValueError: (or ``TypeError``) with the offending fragment
+    """
+    allowed_names = _activation_names()
+
+    def convert(node: ast.AST) -> Any:
+        if isinstance(node, ast.Constant):
+            return node.value
+        if isinstance(node, ast.List):
+            return [convert(e) for e in node.elts]
+        if isinstance(node, ast.Tuple):
+            return tuple(convert(e) for e in node.elts)
+        if isinstance(node, ast.Dict):
+            if any(k is None for k in node.keys):
+                raise ValueError("'**' unpacking is not allowed")
+            return {convert(k): convert(v) for k, v in zip(node.keys, node.values)}
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+            value = convert(node.operand)
+            if not isinstance(value, (int, float)):
+                raise TypeError(f"unary sign on a non-number in '{ast.unparse(node)}'")
+            return -value if isinstance(node.op, ast.USub) else value
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "dict":
+            if node.args:
+                raise ValueError("dict(...) takes keyword arguments only")
+            return {kw.arg: convert(kw.value) for kw in node.keywords if kw.arg is not None}
+        dotted = _dotted(node)
+        if dotted is not None and dotted in allowed_names:
+            return allowed_names[dotted]
+        raise ValueError(
+            f"'{ast.unparse(node)}' is not allowed (only literals, dict(...), and "
+            "nn.<Activation> / th.optim.<Optimizer> names)"
+        )
+
+    try:
+        tree = ast.parse(text.strip(), mode="eval")
+    except SyntaxError as exc:
+        raise ValueError(f"not a Python expression ({exc.msg})") from None
+    value = convert(tree.body)
+    if not isinstance(value, dict):
+        raise TypeError(f"must evaluate to a dict, got {type(value).__name__}")
+    return value
+
+
+# ---------------------------------------------------------------------------- algorithms
+def algorithm_registry() -> dict[str, type]:
+    """``name -> class`` of every algorithm a candidate may use (``sb3_active.offline.ALGORITHMS``)."""
+    from sb3_active.offline import ALGORITHMS
+
+    return dict(ALGORITHMS)
+
+
+def _constructor_parameters(cls: type) -> dict[str, inspect.Parameter]:
+    params: dict[str, inspect.Parameter] = {}
+    for klass in reversed(cls.__mro__):
+        init = klass.__dict__.get("__init__")
+        if init is None:
+            continue
+        try:
+            sig = inspect.signature(init)
+        except (TypeError, ValueError):
+            continue
+        for name, p in sig.parameters.items():
+            if name != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL):
+                params[name] = p
+    # the subclass's own signature decides the defaults
+    for name, p in inspect.signature(cls.__init__).parameters.items():
+        if name != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL):
+            params[name] = p
+    return params
+
+
+#: keys of ``hyperparams``/``grid`` that are not constructor arguments (handled by ``build_model``)
+_SPECIAL_HYPERPARAMS = ("noise_type", "noise_std")
+#: constructor arguments the experiment sets itself
+_RESERVED_HYPERPARAMS = ("policy", "env", "seed", "tensorboard_log", "_init_setup_model")
+
+
+# ---------------------------------------------------------------------------- specs
+@dataclass(frozen=True)
+class CollectRecipe:
+    """How to build a missing dataset with ``sb3_active.data.collect``.
+
+    :param policy: ``"random"``, a path to an SB3 checkpoint (``$VARS`` expanded), or
+        ``"train"`` to train a behaviour policy first with ``train`` (algorithm, steps, hyperparams)
+    :param n_steps: transitions to record
+    :param seed: collection seed
+    :param deterministic: deterministic behaviour actions (default: stochastic, like Minari)
+    :param action_noise: std of Gaussian noise added to the behaviour actions
+    :param train: for ``policy: train``: ``{"algo": "sac", "steps": 5000, "hyperparams": {...}}``
+    """
+
+    policy: str
+    n_steps: int
+    seed: int = 0
+    deterministic: bool = False
+    action_noise: float = 0.0
+    train: dict[str, Any] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "policy": self.policy,
+            "n_steps": self.n_steps,
+            "seed": self.seed,
+            "deterministic": self.deterministic,
+            "action_noise": self.action_noise,
+            "train": self.train,
+        }
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """The offline dataset: a Minari id, downloaded if asked, else collected with ``collect`` if missing."""
+
+    id: str
+    collect: CollectRecipe | None = None
+    download: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"id": self.id, "download": self.download, "collect": None if self.collect is None else self.collect.to_dict()}
+
+
+@dataclass(frozen=True)
+class CandidateSpec:
+    """One candidate configuration ψⁱ: algorithm, policy and hyperparameters, as written in the YAML.
+
+    ``hyperparams`` keeps the YAML-level values (``policy_kwargs`` as a string,
+    ``lin_3e-4`` schedules, ``noise_type``/``noise_std``) so the spec stays JSON-able and
+    picklable; :func:`build_model` turns them into SB3 objects.
+
+    :param name: unique, readable name (used in logs, TensorBoard and file names)
+    :param algo: key of :func:`algorithm_registry`
+    :param policy: SB3 policy name
+    :param hyperparams: constructor keyword arguments (grid multipliers already resolved)
+    :param grid_point: the grid values that produced this candidate, as written (for reports)
+    :param pretrain_steps: offline gradient steps
+    """
+
+    name: str
+    algo: str
+    policy: str
+    hyperparams: dict[str, Any]
+    grid_point: dict[str, Any]
+    pretrain_steps: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "algo": self.algo,
+            "policy": self.policy,
+            "hyperparams": self.hyperparams,
+            "grid_point": self.grid_point,
+            "pretrain_steps": self.pretrain_steps,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> CandidateSpec:
+        return cls(
+            name=d["name"],
+            algo=d["algo"],
+            policy=d["policy"],
+            hyperparams=dict(d["hyperparams"]),
+            grid_point=dict(d["grid_point"]),
+            pretrain_steps=int(d["pretrain_steps"]),
+        )
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """A validated experiment (one top-level key of a zoo YAML file).
+
+    Budget accounting follows SPEC §1: ``n_iterations = budget // (train_steps + eval_steps)``.
+    """
+
+    name: str
+    path: str
+    env_id: str
+    dataset: DatasetSpec
+    candidates: tuple[CandidateSpec, ...]
+    budget: int
+    train_steps: int
+    eval_steps: int
+    rule: str
+    rule_kwargs: dict[str, Any] = field(default_factory=dict)
+    seeds: tuple[int, ...] = (0,)
+    eval_episodes: int | None = None
+    fixed_reset_seed: int | None = 0
+    pseudo_value: float | None = None
+    device: str = "auto"
+
+    @property
+    def n_iterations(self) -> int:
+        """N: online iterations the budget pays for."""
+        return self.budget // (self.train_steps + self.eval_steps)
+
+    @property
+    def candidate_names(self) -> list[str]:
+        return [c.name for c in self.candidates]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "env_id": self.env_id,
+            "dataset": self.dataset.to_dict(),
+            "candidates": [c.to_dict() for c in self.candidates],
+            "budget": self.budget,
+            "train_steps": self.train_steps,
+            "eval_steps": self.eval_steps,
+            "rule": self.rule,
+            "rule_kwargs": self.rule_kwargs,
+            "seeds": list(self.seeds),
+            "eval_episodes": self.eval_episodes,
+            "fixed_reset_seed": self.fixed_reset_seed,
+            "pseudo_value": self.pseudo_value,
+            "device": self.device,
+        }
+
+    def fingerprint(self, keys: tuple[str, ...] | None = None) -> str:
+        """Short hash of the config (or of some of its keys), to refuse a run dir made by another config."""
+        d = self.to_dict()
+        if keys is not None:
+            d = {k: d[k] for k in keys}
+        blob = json.dumps(d, sort_keys=True, default=str).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    def candidate_seed(self, seed: int, index: int) -> int:
+        """Model seed of candidate ``index`` in the repetition with experiment seed ``seed``."""
+        return 1000 * int(seed) + int(index)
+
+
+# ---------------------------------------------------------------------------- validation helpers
+_TOP_KEYS = {
+    "env_id": "Gymnasium env id the dataset was collected on and the policies are fine-tuned on",
+    "dataset": "a Minari id, or {id, download, collect}",
+    "candidates": "list of {algo, policy, hyperparams, grid, pretrain_steps, name}",
+    "pretrain_steps": "offline gradient steps per candidate",
+    "budget": "online transitions (training + evaluation)",
+    "train_steps": "training transitions per iteration",
+    "eval_steps": "evaluation transitions per iteration",
+    "eval_episodes": "evaluate by episodes instead of transitions (null = by transitions)",
+    "rule": "selection rule name",
+    "rule_kwargs": "the rule's parameters",
+    "seeds": "list of experiment seeds (independent repetitions)",
+    "fixed_reset_seed": "reset seed of the downstream task (null = stochastic starts)",
+    "pseudo_value": "v_R, the random-policy value (null = measured)",
+    "device": "torch device for every model",
+}
+_DATASET_KEYS = ("id", "download", "collect")
+_COLLECT_KEYS = ("policy", "n_steps", "seed", "deterministic", "action_noise", "train")
+_TRAIN_KEYS = ("algo", "steps", "hyperparams")
+_CANDIDATE_KEYS = ("algo", "policy", "hyperparams", "grid", "pretrain_steps", "name")
+_MULTIPLIER = re.compile(r"^x([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)$")
+_LINEAR = re.compile(r"^lin_([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)$")
+
+
+class _Validator:
+    def __init__(self, path: str, experiment: str) -> None:
+        self.path = path
+        self.experiment = experiment
+
+    def error(self, key: str, problem: str, allowed: str | None = None) -> ConfigError:
+        msg = f"{self.path}: key '{self.experiment}.{key}': {problem}"
+        if allowed:
+            msg += f". Allowed: {allowed}"
+        return ConfigError(msg)
+
+    def unknown_keys(self, key: str, given: Mapping[str, Any], allowed: tuple[str, ...] | list[str]) -> None:
+        extra = [k for k in given if k not in allowed]
+        if extra:
+            where = f"{key}.{extra[0]}" if key else str(extra[0])
+            raise self.error(where, "unknown key", ", ".join(allowed))
+
+    def integer(self, key: str, value: Any, minimum: int = 0) -> int:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or float(value) != int(value):
+            raise self.error(key, f"must be an integer (write !!float 1e6 for 1e6), got {value!r}")
+        value = int(value)
+        if value < minimum:
+            raise self.error(key, f"must be >= {minimum}, got {value}")
+        return value
+
+    def number(self, key: str, value: Any) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.error(key, f"must be a number, got {value!r}")
+        return float(value)
+
+    def boolean(self, key: str, value: Any) -> bool:
+        if not isinstance(value, bool):
+            raise self.error(key, f"must be true or false, got {value!r}")
+        return value
+
+    def string(self, key: str, value: Any) -> str:
+        if not isinstance(value, str) or not value:
+            raise self.error(key, f"must be a non-empty string, got {value!r}")
+        return value
+
+    def mapping(self, key: str, value: Any) -> Mapping[str, Any]:
+        if not isinstance(value, Mapping):
+            raise self.error(key, f"must be a mapping (key: value), got {type(value).__name__}")
+        return value
+
+
+def _check_hyperparam_value(v: _Validator, key: str, name: str, value: Any, cls: type) -> Any:
+    """Check one fixed hyperparameter value; returns the (JSON-able) value to keep."""
+    if name == "policy_kwargs":
+        if isinstance(value, str):
+            try:
+                parse_policy_kwargs(value)
+            except (TypeError, ValueError) as exc:
+                raise v.error(key, f"policy_kwargs string {value!r}: {exc}") from None
+        elif not isinstance(value, Mapping):
+            raise v.error(key, "policy_kwargs must be a string like \"dict(net_arch=[64, 64])\" or a mapping")
+        return value
+    if name == "noise_type":
+        if value not in ("normal", None):
+            raise v.error(key, f"unknown noise_type {value!r}", "normal")
+        return value
+    if name == "noise_std":
+        return v.number(key, value)
+    if isinstance(value, str) and value.startswith("lin_"):
+        if not _LINEAR.match(value):
+            raise v.error(key, f"bad linear schedule {value!r}", "lin_<number>, e.g. lin_3e-4")
+        return value
+    return value
+
+
+def _resolve_grid_value(v: _Validator, key: str, name: str, token: Any, params: dict[str, inspect.Parameter]) -> Any:
+    """Turn a grid token (``default``, ``x0.5``, a value) into the hyperparameter value (``None`` = default)."""
+    if token == "default":
+        return None
+    if isinstance(token, str) and (m := _MULTIPLIER.match(token)):
+        if name not in params or params[name].default is inspect.Parameter.empty:
+            raise v.error(key, f"'{token}' multiplies the algorithm's default but '{name}' has none")
+        default = params[name].default
+        if isinstance(default, bool) or not isinstance(default, (int, float)):
+            raise v.error(key, f"'{token}' needs a numeric default for '{name}', the default is {default!r}")
+        scaled = default * float(m.group(1))
+        if isinstance(default, int):
+            scaled = max(1, round(scaled))
+        return scaled
+    return token
+
+
+def _format_token(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+def _expand_candidates(
+    v: _Validator, raw: Any, default_pretrain_steps: int | None, registry: dict[str, type]
+) -> list[CandidateSpec]:
+    if not isinstance(raw, list) or not raw:
+        raise v.error("candidates", "must be a non-empty list of {algo, hyperparams, grid, ...} entries")
+    specs: list[CandidateSpec] = []
+    for e, entry in enumerate(raw):
+        ekey = f"candidates[{e}]"
+        if isinstance(entry, str):
+            entry = {"algo": entry}
+        entry = v.mapping(ekey, entry)
+        v.unknown_keys(ekey, entry, _CANDIDATE_KEYS)
+        if "algo" not in entry:
+            raise v.error(f"{ekey}.algo", "missing", ", ".join(sorted(registry)))
+        algos = entry["algo"] if isinstance(entry["algo"], list) else [entry["algo"]]
+        if not algos:
+            raise v.error(f"{ekey}.algo", "empty list", ", ".join(sorted(registry)))
+        for a in algos:
+            if not isinstance(a, str) or a.lower() not in registry:
+                raise v.error(f"{ekey}.algo", f"unknown algorithm {a!r}", ", ".join(sorted(registry)))
+        policy = v.string(f"{ekey}.policy", entry.get("policy", "MlpPolicy"))
+        fixed = dict(v.mapping(f"{ekey}.hyperparams", entry.get("hyperparams") or {}))
+        grid = dict(v.mapping(f"{ekey}.grid", entry.get("grid") or {}))
+        for gname, values in grid.items():
+            if not isinstance(values, list) or not values:
+                raise v.error(f"{ekey}.grid.{gname}", f"must be a non-empty list of values, got {values!r}")
+            if gname in fixed:
+                raise v.error(f"{ekey}.grid.{gname}", "is also set in hyperparams; keep it in one place")
+        pretrain_steps = entry.get("pretrain_steps", default_pretrain_steps)
+        if pretrain_steps is None:
+            raise v.error("pretrain_steps", "missing (set it at the top level or per candidate entry)")
+        pretrain_steps = v.integer(f"{ekey}.pretrain_steps", pretrain_steps, minimum=0)
+        prefix = entry.get("name")
+        if prefix is not None:
+            prefix = v.string(f"{ekey}.name", prefix)
+        grid_names = list(grid)
+        for algo in algos:
+            algo = algo.lower()
+            cls = registry[algo]
+            params = _constructor_parameters(cls)
+            allowed = sorted([p for p in params if p not in _RESERVED_HYPERPARAMS] + list(_SPECIAL_HYPERPARAMS))
+            for hname in list(fixed) + grid_names:
+                section = "hyperparams" if hname in fixed else "grid"
+                if hname in _RESERVED_HYPERPARAMS:
+                    raise v.error(
+                        f"{ekey}.{section}.{hname}",
+                        f"'{hname}' is set by the experiment (seeds: top-level 'seeds'; logs: the run dir)",
+                    )
+                if hname not in allowed:
+                    raise v.error(f"{ekey}.{section}.{hname}", f"not a hyperparameter of {algo}", ", ".join(allowed))
+            base = {k: _check_hyperparam_value(v, f"{ekey}.hyperparams.{k}", k, val, cls) for k, val in fixed.items()}
+            for combo in itertools.product(*(grid[g] for g in grid_names)):
+                hyper = dict(base)
+                point: dict[str, Any] = {}
+                for gname, token in zip(grid_names, combo):
+                    gkey = f"{ekey}.grid.{gname}"
+                    value = _resolve_grid_value(v, gkey, gname, token, params)
+                    point[gname] = token
+                    if value is not None:
+                        hyper[gname] = _check_hyperparam_value(v, gkey, gname, value, cls)
+                name = prefix or algo
+                if point:
+                    name += "-" + "-".join(f"{g}={_format_token(t)}" for g, t in point.items())
+                specs.append(
+                    CandidateSpec(
+                        name=name,
+                        algo=algo,
+                        policy=policy,
+                        hyperparams=hyper,
+                        grid_point=point,
+                        pretrain_steps=pretrain_steps,
+                    )
+                )
+    # unique names
+    seen: dict[str, int] = {}
+    unique: list[CandidateSpec] = []
+    for spec in specs:
+        count = seen.get(spec.name, 0)
+        seen[spec.name] = count + 1
+        if count:
+            spec = CandidateSpec(**{**spec.__dict__, "name": f"{spec.name}-{count + 1}"})
+        unique.append(spec)
+    return unique
+
+
+def _parse_dataset(v: _Validator, raw: Any) -> DatasetSpec:
+    if isinstance(raw, str):
+        return DatasetSpec(id=v.string("dataset", raw))
+    raw = v.mapping("dataset", raw)
+    v.unknown_keys("dataset", raw, _DATASET_KEYS)
+    if "id" not in raw:
+        raise v.error("dataset.id", "missing (a Minari dataset id like 'sb3active/hopper/medium-v0' or a path)")
+    dataset_id = v.string("dataset.id", raw["id"])
+    download = v.boolean("dataset.download", raw.get("download", False))
+    recipe = None
+    if raw.get("collect") is not None:
+        c = v.mapping("dataset.collect", raw["collect"])
+        v.unknown_keys("dataset.collect", c, _COLLECT_KEYS)
+        if "n_steps" not in c:
+            raise v.error("dataset.collect.n_steps", "missing (transitions to record)")
+        policy = c.get("policy", "random")
+        train = None
+        if isinstance(policy, Mapping):
+            raise v.error(
+                "dataset.collect.policy",
+                "must be a string; to train a behaviour policy write 'policy: train' and a 'train:' section",
+                "random, train, or a path to an SB3 checkpoint (.zip)",
+            )
+        policy = v.string("dataset.collect.policy", policy)
+        if policy == "train":
+            t = v.mapping("dataset.collect.train", c.get("train") or {})
+            v.unknown_keys("dataset.collect.train", t, _TRAIN_KEYS)
+            stock = _stock_algorithms()
+            algo = str(t.get("algo", "sac")).lower()
+            if algo not in stock:
+                raise v.error("dataset.collect.train.algo", f"unknown algorithm {algo!r}", ", ".join(sorted(stock)))
+            train = {
+                "algo": algo,
+                "steps": v.integer("dataset.collect.train.steps", t.get("steps", 10_000), minimum=1),
+                "hyperparams": dict(v.mapping("dataset.collect.train.hyperparams", t.get("hyperparams") or {})),
+            }
+            if isinstance(train["hyperparams"].get("policy_kwargs"), str):
+                try:
+                    parse_policy_kwargs(train["hyperparams"]["policy_kwargs"])
+                except (TypeError, ValueError) as exc:
+                    raise v.error("dataset.collect.train.hyperparams.policy_kwargs", str(exc)) from None
+        elif c.get("train") is not None:
+            raise v.error("dataset.collect.train", "only used with 'policy: train'")
+        recipe = CollectRecipe(
+            policy=policy,
+            n_steps=v.integer("dataset.collect.n_steps", c["n_steps"], minimum=1),
+            seed=v.integer("dataset.collect.seed", c.get("seed", 0)),
+            deterministic=v.boolean("dataset.collect.deterministic", c.get("deterministic", False)),
+            action_noise=v.number("dataset.collect.action_noise", c.get("action_noise", 0.0)),
+            train=train,
+        )
+    return DatasetSpec(id=dataset_id, collect=recipe, download=download)
+
+
+def _stock_algorithms() -> dict[str, type]:
+    """SB3 / sb3-contrib online algorithms a behaviour policy may be trained with."""
+    from sb3_contrib import TQC, CrossQ
+    from stable_baselines3 import SAC, TD3
+
+    return {"sac": SAC, "td3": TD3, "tqc": TQC, "crossq": CrossQ}
+
+
+def _rule_names_and_params() -> dict[str, list[str] | None]:
+    """Rule name -> accepted parameter names (``None`` = unknown, not checked)."""
+    try:
+        from sb3_active.strategies import RULES
+    except ImportError:
+        return {name: None for name in _RULE_FALLBACK}
+    out: dict[str, list[str] | None] = {}
+    for name, cls in RULES.items():
+        try:
+            params = [
+                p
+                for p, par in inspect.signature(cls.__init__).parameters.items()
+                if p != "self" and par.kind not in (par.VAR_KEYWORD, par.VAR_POSITIONAL)
+            ]
+        except (TypeError, ValueError):
+            params = None
+        out[name] = params
+    return out
+
+
+def _parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type]) -> ExperimentConfig:
+    v = _Validator(path, name)
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"{path}: experiment '{name}' must be a mapping of keys, got {type(raw).__name__}")
+    v.unknown_keys("", raw, list(_TOP_KEYS))
+    for required in ("env_id", "dataset", "candidates", "budget", "train_steps", "eval_steps"):
+        if required not in raw:
+            raise v.error(required, f"missing ({_TOP_KEYS[required]})")
+    env_id = v.string("env_id", raw["env_id"])
+    dataset = _parse_dataset(v, raw["dataset"])
+    default_pretrain = raw.get("pretrain_steps")
+    candidates = _expand_candidates(v, raw["candidates"], default_pretrain, registry)
+    budget = v.integer("budget", raw["budget"], minimum=1)
+    train_steps = v.integer("train_steps", raw["train_steps"], minimum=1)
+    eval_steps = v.integer("eval_steps", raw["eval_steps"], minimum=1)
+    eval_episodes = raw.get("eval_episodes")
+    if eval_episodes is not None:
+        eval_episodes = v.integer("eval_episodes", eval_episodes, minimum=1)
+    rules = _rule_names_and_params()
+    rule = v.string("rule", raw.get("rule", "active"))
+    if rule not in rules:
+        raise v.error("rule", f"unknown rule {rule!r}", ", ".join(sorted(rules)))
+    rule_kwargs = dict(v.mapping("rule_kwargs", raw.get("rule_kwargs") or {}))
+    accepted = rules[rule]
+    if accepted is not None:
+        for k in rule_kwargs:
+            if k not in accepted:
+                raise v.error(
+                    f"rule_kwargs.{k}", f"not a parameter of rule '{rule}'", ", ".join(accepted) or "(none)"
+                )
+    seeds_raw = raw.get("seeds", [0])
+    if isinstance(seeds_raw, int) and not isinstance(seeds_raw, bool):
+        seeds_raw = [seeds_raw]
+    if not isinstance(seeds_raw, list) or not seeds_raw:
+        raise v.error("seeds", f"must be a non-empty list of integers, got {seeds_raw!r}")
+    seeds = tuple(v.integer(f"seeds[{i}]", s) for i, s in enumerate(seeds_raw))
+    if len(set(seeds)) != len(seeds):
+        raise v.error("seeds", f"contains duplicates: {list(seeds)}")
+    fixed_reset_seed = raw.get("fixed_reset_seed", 0)
+    if fixed_reset_seed is not None:
+        fixed_reset_seed = v.integer("fixed_reset_seed", fixed_reset_seed)
+    pseudo_value = raw.get("pseudo_value")
+    if pseudo_value is not None:
+        pseudo_value = v.number("pseudo_value", pseudo_value)
+    device = v.string("device", raw.get("device", "auto"))
+    config = ExperimentConfig(
+        name=name,
+        path=path,
+        env_id=env_id,
+        dataset=dataset,
+        candidates=tuple(candidates),
+        budget=budget,
+        train_steps=train_steps,
+        eval_steps=eval_steps,
+        rule=rule,
+        rule_kwargs=rule_kwargs,
+        seeds=seeds,
+        eval_episodes=eval_episodes,
+        fixed_reset_seed=fixed_reset_seed,
+        pseudo_value=pseudo_value,
+        device=device,
+    )
+    iteration = train_steps + eval_steps
+    if config.n_iterations < 1:
+        raise v.error("budget", f"{budget} transitions do not pay for one iteration of {iteration} (train + eval)")
+    if rule in ("active", "ucb", "fta") and config.n_iterations < len(candidates):
+        raise v.error(
+            "budget",
+            f"{budget} transitions pay for {config.n_iterations} iterations of {iteration}, fewer than the "
+            f"{len(candidates)} candidates rule '{rule}' must each fine-tune once; "
+            f"raise it to at least {len(candidates) * iteration}",
+        )
+    return config
+
+
+def _read_yaml(path: str) -> Mapping[str, Any]:
+    if not os.path.isfile(path):
+        raise ConfigError(f"{path}: no such config file")
+    try:
+        with open(path) as f:
+            raw = yaml.load(f, Loader=_ZooLoader)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(raw, Mapping) or not raw:
+        raise ConfigError(f"{path}: must map experiment names to their settings (rl-zoo style), got {raw!r}")
+    return raw
+
+
+def load_configs(path: str | os.PathLike[str]) -> dict[str, ExperimentConfig]:
+    """Load and validate every experiment of a zoo YAML file.
+
+    :raises ConfigError: on the first problem, naming the file, the key and the allowed values
+    """
+    path = str(path)
+    raw = _read_yaml(path)
+    registry = algorithm_registry()
+    return {str(name): _parse_experiment(path, str(name), body, registry) for name, body in raw.items()}
+
+
+def load_config(path: str | os.PathLike[str], name: str | None = None) -> ExperimentConfig:
+    """Load and validate one experiment: ``name``, or the only one in the file.
+
+    :raises ConfigError: on the first problem, naming the file, the key and the allowed values
+    """
+    path = str(path)
+    raw = _read_yaml(path)
+    names = [str(k) for k in raw]
+    if name is None:
+        if len(names) > 1:
+            raise ConfigError(f"{path}: holds several experiments; pick one with -n/--name. Allowed: {', '.join(names)}")
+        name = names[0]
+    if name not in names:
+        raise ConfigError(f"{path}: no experiment '{name}'. Allowed: {', '.join(names)}")
+    return _parse_experiment(path, name, raw[name], algorithm_registry())
+
+
+# ---------------------------------------------------------------------------- building models
+def resolve_hyperparams(hyperparams: Mapping[str, Any], action_dim: int | None = None) -> dict[str, Any]:
+    """YAML-level hyperparameters -> SB3 constructor keyword arguments.
+
+    ``policy_kwargs`` strings are parsed with :func:`parse_policy_kwargs`, ``lin_<v>`` becomes
+    ``LinearSchedule(v, 0, 1)`` (rl-zoo's ``linear_schedule``), ``noise_type: normal`` with
+    ``noise_std`` becomes a ``NormalActionNoise`` (needs ``action_dim``).
+    """
+    from stable_baselines3.common.utils import LinearSchedule
+
+    out: dict[str, Any] = {}
+    noise_type = hyperparams.get("noise_type")
+    noise_std = hyperparams.get("noise_std")
+    for key, value in hyperparams.items():
+        if key in _SPECIAL_HYPERPARAMS:
+            continue
+        if key == "policy_kwargs" and isinstance(value, str):
+            value = parse_policy_kwargs(value)
+        elif isinstance(value, str) and (m := _LINEAR.match(value)):
+            value = LinearSchedule(float(m.group(1)), 0.0, 1.0)
+        out[key] = value
+    if noise_type == "normal":
+        import numpy as np
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        if action_dim is None:
+            raise ValueError("noise_type needs the action dimension")
+        std = 0.1 if noise_std is None else float(noise_std)
+        out["action_noise"] = NormalActionNoise(np.zeros(action_dim), std * np.ones(action_dim))
+    return out
+
+
+def build_model(
+    spec: CandidateSpec,
+    env: Any,
+    seed: int,
+    tensorboard_log: str | None = None,
+    device: str = "auto",
+    verbose: int = 0,
+) -> Any:
+    """Instantiate the SB3 model of a candidate on ``env``."""
+    cls = algorithm_registry()[spec.algo]
+    action_dim = int(env.action_space.shape[0]) if getattr(env.action_space, "shape", None) else None
+    kwargs = resolve_hyperparams(spec.hyperparams, action_dim)
+    kwargs.setdefault("device", device)
+    kwargs.setdefault("verbose", verbose)
+    return cls(spec.policy, env, seed=seed, tensorboard_log=tensorboard_log, **kwargs)
+
+
+def describe_candidates(config: ExperimentConfig) -> list[dict[str, Any]]:
+    """One row per candidate: name, algorithm, grid point (for tables)."""
+    return [{"name": c.name, "algo": c.algo, **{k: _format_token(t) for k, t in c.grid_point.items()}} for c in config.candidates]
+
+
+def config_path_for_run(run_dir: str | os.PathLike[str]) -> Path:
+    """Where a run directory keeps the resolved config it was made with."""
+    return Path(run_dir) / "experiment.json"
