@@ -36,10 +36,9 @@ class BehaviorPolicy:
 
 def _sb3_algorithm_for(path: Path):
     """The SB3 / sb3-contrib algorithm class a checkpoint was saved from."""
-    from stable_baselines3.common.save_util import load_from_zip_file
-
     import sb3_contrib
     import stable_baselines3
+    from stable_baselines3.common.save_util import load_from_zip_file
 
     data, _, _ = load_from_zip_file(path, device="cpu", load_data=True, custom_objects=None)
     policy_class = data.get("policy_class") if data else None
@@ -178,7 +177,7 @@ def collect(
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     try:
         minari.dataset.minari_dataset.parse_dataset_id(dataset_id)
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         raise DatasetError(
             f"'{dataset_id}' is not a valid Minari dataset id ({exc}). "
             "Fix: use '<namespace>/<env>/<level>-v<version>', e.g. 'sb3active/hopper/medium-v0'."

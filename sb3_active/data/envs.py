@@ -15,8 +15,8 @@ def _register_robotics() -> None:
     import io
 
     try:
-        # gymnasium-robotics prints a notice about Adroit envs on import; keep our stdout clean.
-        with contextlib.redirect_stdout(io.StringIO()):
+        # gymnasium-robotics prints a notice about its Adroit envs on import; keep the output clean.
+        with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
             import gymnasium_robotics
 
         gym.register_envs(gymnasium_robotics)

@@ -298,9 +298,10 @@ def fill_replay_buffer(buffer: ReplayBuffer, data: OfflineData) -> ReplayBuffer:
         )
     if buffer.optimize_memory_usage:
         raise ValueError("fill_replay_buffer does not support optimize_memory_usage=True buffers")
-    if n > buffer.buffer_size - buffer.pos:
+    room = 0 if buffer.full else buffer.buffer_size - buffer.pos
+    if n > room:
         raise ValueError(
-            f"Replay buffer has room for {buffer.buffer_size - buffer.pos} transitions, dataset "
+            f"Replay buffer has room for {room} transitions, dataset "
             f"'{data.dataset_id}' has {n}. Fix: create the model with buffer_size >= {buffer.pos + n}."
         )
     sl = slice(buffer.pos, buffer.pos + n)
