@@ -39,6 +39,7 @@ __all__ = [
     "SelectionRule",
     "SelectionState",
     "UCBRule",
+    "check_budget",
     "make_rule",
 ]
 
@@ -247,6 +248,10 @@ class SelectionRule:
         """Fine-tuning iterations the rule needs at least (check it before spending any budget)."""
         return n_lineages if self.fine_tunes else 0
 
+    def min_transitions(self, n_lineages: int, train_steps: int, eval_steps: int) -> int:
+        """Environment transitions the rule needs at least (see :func:`check_budget`)."""
+        return self.min_iterations(n_lineages) * (train_steps + eval_steps)
+
     def get_params(self) -> dict[str, Any]:
         """The rule's parameters, as ``make_rule(rule.name, **rule.get_params())`` takes them."""
         return {k: getattr(self, k) for k in _init_params(type(self))}
@@ -415,6 +420,9 @@ class BestRule(SelectionRule):
         self.last_info = {"chosen_by": "done"}
         return None
 
+    def min_transitions(self, n_lineages: int, train_steps: int, eval_steps: int) -> int:
+        return n_lineages * eval_steps
+
 
 class RandomRule(SelectionRule):
     """random: a pretrained policy drawn uniformly at random (from the state's RNG, kept in
@@ -446,6 +454,41 @@ RULES: dict[str, type[SelectionRule]] = {
 def _init_params(cls: type) -> list[str]:
     sig = inspect.signature(cls.__init__)
     return [p for p in sig.parameters if p != "self"]
+
+
+def check_budget(rule: SelectionRule, n_lineages: int, budget: int, train_steps: int, eval_steps: int) -> int:
+    """Check, before any budget is spent, that ``budget`` is enough for ``rule`` on ``n_lineages``.
+
+    :param rule: the selection rule
+    :param n_lineages: number K of candidates
+    :param budget: online budget in environment transitions
+    :param train_steps: fine-tuning transitions per iteration
+    :param eval_steps: evaluation transitions per iteration (and per pretrained evaluation of ``best``)
+    :return: ``N = budget // (train_steps + eval_steps)``, the number of iterations the budget pays for
+    :raises ValueError: the budget cannot pay for what the rule needs at least (one iteration per
+        candidate for ``active``/``ucb``/``fta``, one iteration for ``fts``, K evaluations for ``best``)
+    """
+    for label, x, low in (
+        ("budget", budget, 0),
+        ("train_steps", train_steps, 1),
+        ("eval_steps", eval_steps, 1),
+    ):
+        if isinstance(x, bool) or int(x) != x or x < low:
+            raise ValueError(f"{label} must be an integer >= {low}, got {x!r}.")
+    n_iterations = int(budget) // (int(train_steps) + int(eval_steps))
+    needed = rule.min_transitions(n_lineages, int(train_steps), int(eval_steps))
+    if needed > budget:
+        if rule.fine_tunes:
+            why = (
+                f"{rule.min_iterations(n_lineages)} iteration(s) of {train_steps} + {eval_steps} transitions"
+            )
+        else:
+            why = f"{n_lineages} evaluations of {eval_steps} transitions"
+        raise ValueError(
+            f"a budget of {budget} transitions is too small for rule {rule.name!r} with {n_lineages} candidates: "
+            f"it needs at least {needed} ({why}); raise the budget or use fewer candidates."
+        )
+    return n_iterations
 
 
 def make_rule(name: str | SelectionRule, **params: Any) -> SelectionRule:

@@ -17,6 +17,7 @@ from sb3_active.forecast import EPS_REL, Forecast, forecast, forecast_horizon
 PURE_MODULES = [
     "sb3_active.forecast",
     "sb3_active.strategies",
+    "sb3_active.bank",
 ]
 
 
