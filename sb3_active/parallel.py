@@ -18,6 +18,7 @@ depends only on its arguments, never on which worker ran it or in what order.
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import traceback
 from collections.abc import Callable, Sequence
@@ -25,14 +26,12 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any
 
-import multiprocessing
-
-__all__ = ["BACKENDS", "JobError", "Job", "default_workers", "run_jobs"]
+__all__ = ["BACKENDS", "Job", "JobError", "default_workers", "run_jobs"]
 
 BACKENDS = ("local", "ray")
 
 #: environment variables a job sees exactly as the driver does
-FORWARDED_ENV = ("MINARI_DATASETS_PATH", "SB3ACTIVE_CACHE_DIR", "PYTHONHASHSEED")
+FORWARDED_ENV = ("MINARI_DATASETS_PATH", "SB3_ACTIVE_CACHE", "PYTHONHASHSEED", "PYTHONPATH")
 
 
 class JobError(RuntimeError):
@@ -72,7 +71,7 @@ def _run_job(function: Callable[..., Any], kwargs: dict[str, Any], threads: int,
     torch.set_num_threads(threads)
     try:
         return function(**kwargs)
-    except BaseException as exc:
+    except Exception as exc:  # noqa: BLE001 - re-raised with the worker's traceback
         # keep the worker's traceback: exceptions cross process boundaries without it
         raise JobError(f"{type(exc).__name__}: {exc}\n--- worker traceback ---\n{traceback.format_exc()}") from None
 
@@ -138,7 +137,7 @@ def run_jobs(
                         value = future.result()
                     except JobError as exc:
                         raise JobError(f"job '{jobs[i].name}' failed: {exc}") from None
-                    except Exception as exc:  # e.g. BrokenProcessPool: the worker died
+                    except Exception as exc:  # noqa: BLE001 - e.g. BrokenProcessPool: the worker died
                         raise JobError(f"job '{jobs[i].name}' failed: {type(exc).__name__}: {exc}") from None
                     finished(i, value)
         except BaseException:
@@ -183,7 +182,7 @@ def _run_ray(
                 i = refs[ref]
                 try:
                     value = ray.get(ref)
-                except Exception as exc:
+                except Exception as exc:  # noqa: BLE001 - re-raised with the job's name
                     cause = getattr(exc, "cause", None) or exc
                     raise JobError(f"job '{jobs[i].name}' failed on Ray: {cause}") from None
                 finished(i, value)

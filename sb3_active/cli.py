@@ -1,0 +1,321 @@
+"""The ``sb3-active`` command line.
+
+::
+
+    sb3-active run zoo_configs/demo.yml                 # dataset -> pretrain -> select -> report
+    sb3-active pretrain CONFIG   /   sb3-active select CONFIG   /   sb3-active report RUN_DIR
+    sb3-active bank CONFIG       /   sb3-active replay BANK --rules active fta fts best random
+    sb3-active collect ENV ...   /   sb3-active datasets           # the data commands
+
+Every command prints one clear error (no traceback) for a mistake a user can make.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+
+__all__ = ["build_parser", "main"]
+
+_EPILOG = "Config format: rl-baselines3-zoo-style YAML, see zoo_configs/demo.yml (annotated) and the README."
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="experiment YAML file (rl-zoo style: top-level key = experiment name)")
+    p.add_argument("-n", "--name", default=None, help="experiment to run when the file holds several")
+    p.add_argument(
+        "--run-dir",
+        default="runs",
+        help="root of the run directories; seed s of experiment NAME goes to RUN_DIR/NAME/seed_s",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        action="append",
+        default=None,
+        help="run only this experiment seed (repeatable; default: every seed of the config)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+
+
+def _add_parallel_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="where independent jobs (one per candidate) run: local worker processes or a Ray cluster",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="parallel jobs (local: worker processes, 0 = in this process; ray: CPUs of a local instance); "
+        "default: one per CPU core",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        help="Ray cluster to connect to (e.g. 'auto' or 'ray://head:10001'); default: start a local instance",
+    )
+
+
+def _add_dataset_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--behavior-policy",
+        default=None,
+        metavar="PATH",
+        help="SB3 checkpoint (.zip) to collect the dataset with when it is missing "
+        "(overrides the config's dataset.collect.policy)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``sb3-active`` argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="sb3-active",
+        description=(
+            "Offline-to-online RL with active policy selection for stable-baselines3: pretrain K candidate "
+            "policies on a Minari dataset, then spend a budget of online transitions fine-tuning the "
+            "candidates a selection rule picks, and return the best policy found."
+        ),
+        epilog=_EPILOG,
+    )
+    from sb3_active import __version__
+
+    parser.add_argument("--version", action="version", version=f"sb3-active {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser(
+        "run",
+        help="the whole experiment: dataset, pretraining, online selection, report",
+        description=(
+            "Make or load the dataset (collecting it with the config's recipe when missing), pretrain every "
+            "candidate (skipping those already pretrained in the run directory), run the online stage with "
+            "ActiveO2O (resuming it if it was interrupted; nothing is trained again once the budget is "
+            "spent), and write the report. Prints where the report, the TensorBoard logs and the chosen "
+            "policy are."
+        ),
+        epilog=_EPILOG,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    _add_config_args(p)
+    _add_parallel_args(p)
+    _add_dataset_args(p)
+    p.set_defaults(func=_run, stages=("pretrain", "select", "report"))
+
+    p = sub.add_parser(
+        "pretrain",
+        help="make/load the dataset and pretrain every candidate (offline stage only)",
+        description=(
+            "Offline stage only: make or load the dataset and pretrain every candidate not yet pretrained "
+            "in the run directory, one parallel job per candidate."
+        ),
+        epilog=_EPILOG,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    _add_config_args(p)
+    _add_parallel_args(p)
+    _add_dataset_args(p)
+    p.set_defaults(func=_run, stages=("pretrain",))
+
+    p = sub.add_parser(
+        "select",
+        help="online stage on already-pretrained candidates, then the report",
+        description=(
+            "Online stage only: load the candidates pretrained by `sb3-active pretrain` in the run "
+            "directory and run (or resume) ActiveO2O with the config's rule and budget, then write the report."
+        ),
+        epilog=_EPILOG,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    _add_config_args(p)
+    p.set_defaults(func=_run, stages=("select", "report"), backend="local", workers=None, ray_address=None,
+                   behavior_policy=None)
+
+    p = sub.add_parser(
+        "report",
+        help="write report.md and PNG plots of a run directory and print its summary table",
+        description=(
+            "Read a run directory (RUN_DIR/NAME/seed_s, or RUN_DIR/NAME to report every seed) and write "
+            "report.md with the plots lineage_values.png (value vs transitions spent, switch points), "
+            "budget_per_candidate.png and best_value.png; print the candidate table."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("run_dir", help="a seed folder written by `sb3-active run`, or the experiment folder above it")
+    p.set_defaults(func=_report)
+
+    p = sub.add_parser(
+        "bank",
+        help="record a curve bank: fine-tune every candidate alone for the whole budget (resumable, parallel)",
+        description=(
+            "Pretrain the candidates if needed, then fine-tune each one alone for N = budget // (train_steps + "
+            "eval_steps) iterations, recording its value after every iteration: one parallel job per "
+            "candidate, each saved as soon as it finishes (re-running resumes). The bank is written to "
+            "RUN_DIR/NAME/seed_s/bank/bank.json; replay rules on it with `sb3-active replay`."
+        ),
+        epilog=_EPILOG,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    _add_config_args(p)
+    _add_parallel_args(p)
+    _add_dataset_args(p)
+    p.add_argument("--n-iterations", type=int, default=None, help="iterations per lineage (default: the budget's N)")
+    p.set_defaults(func=_bank)
+
+    p = sub.add_parser(
+        "replay",
+        help="replay selection rules on a recorded curve bank and report their normalized scores",
+        description=(
+            "Replay each rule exactly on a curve bank (no training: the lineages are independent) and write "
+            "bank_report.md, bank_scores.png, bank_curves.png and replay.json next to the bank (or in --out)."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("bank", help="bank.json written by `sb3-active bank`")
+    p.add_argument(
+        "--rules",
+        nargs="+",
+        default=["active", "ucb", "fta", "fts", "best", "random"],
+        help="rules to replay (names of sb3_active.strategies.RULES)",
+    )
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="replay seeds of the rules' RNG")
+    p.add_argument("--out", default=None, help="output folder (default: the bank's folder)")
+    p.set_defaults(func=_replay)
+
+    try:
+        from sb3_active.data.cli import add_data_commands
+    except ImportError as exc:  # pragma: no cover - the data layer ships with the package
+        reason = str(exc)
+
+        def _missing(args: argparse.Namespace) -> int:
+            raise SystemExit(f"sb3-active: the data commands are unavailable ({reason}); reinstall sb3-active.")
+
+        for name in ("collect", "datasets"):
+            sub.add_parser(name, help=f"(unavailable: {reason})").set_defaults(func=_missing)
+    else:
+        add_data_commands(sub)
+    return parser
+
+
+# ---------------------------------------------------------------------------- commands
+def _load(args: argparse.Namespace):
+    from sb3_active.zoo import load_config
+
+    return load_config(args.config, args.name)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from sb3_active.experiment import run_experiment
+
+    config = _load(args)
+    run_experiment(
+        config,
+        root=args.run_dir,
+        seeds=args.seed,
+        backend=args.backend,
+        workers=args.workers,
+        address=args.ray_address,
+        behavior_policy=args.behavior_policy,
+        stages=args.stages,
+        progress_bar=not args.no_progress,
+    )
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from sb3_active.experiment import ExperimentError
+    from sb3_active.report import write_report
+
+    root = Path(args.run_dir)
+    if (root / "experiment.json").is_file():
+        dirs = [root]
+    else:
+        dirs = sorted(p for p in root.glob("seed_*") if (p / "experiment.json").is_file())
+        if not dirs:
+            raise ExperimentError(
+                f"{root} is not an sb3-active run directory (no experiment.json, no seed_* folders). "
+                "Fix: pass RUN_DIR/NAME/seed_s as written by `sb3-active run`."
+            )
+    for d in dirs:
+        path = write_report(d)
+        print(f"Report:       {path}")
+        print(f"TensorBoard:  tensorboard --logdir {d / 'tb'}")
+    return 0
+
+
+def _bank(args: argparse.Namespace) -> int:
+    from sb3_active.experiment import (
+        ensure_dataset,
+        prepare_run_dir,
+        pretrain_candidates,
+        record_bank,
+        run_paths,
+    )
+
+    config = _load(args)
+    seeds = args.seed or list(config.seeds)
+    data = ensure_dataset(config, behavior_policy=args.behavior_policy, progress_bar=not args.no_progress)
+    for seed in seeds:
+        paths = run_paths(config, seed, args.run_dir)
+        prepare_run_dir(config, paths, seed)
+        pretrain_candidates(config, seed, paths, args.backend, args.workers, args.ray_address, not args.no_progress)
+        bank = record_bank(
+            config,
+            seed,
+            paths,
+            data,
+            backend=args.backend,
+            workers=args.workers,
+            address=args.ray_address,
+            n_iterations=args.n_iterations,
+            progress_bar=not args.no_progress,
+        )
+        print(f"Curve bank:   {bank}")
+        print(f"Replay it:    sb3-active replay {bank}")
+    return 0
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from sb3_active.report import write_bank_report
+
+    if not os.path.isfile(args.bank):
+        raise FileNotFoundError(f"no curve bank at {args.bank}. Fix: record one with `sb3-active bank CONFIG`.")
+    path = write_bank_report(args.bank, args.rules, args.seeds, args.out)
+    print(f"Report:       {path}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console-script entry point; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 2
+    from sb3_active.zoo import ConfigError
+
+    user_errors: tuple[type[BaseException], ...] = (ConfigError, FileNotFoundError)
+    try:
+        from sb3_active.data import DatasetError
+        from sb3_active.experiment import ExperimentError
+
+        user_errors += (DatasetError, ExperimentError)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        return int(args.func(args) or 0)
+    except user_errors as exc:
+        print(f"sb3-active {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("sb3-active: interrupted; re-run the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

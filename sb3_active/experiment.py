@@ -1,0 +1,660 @@
+"""The end-to-end experiment behind ``sb3-active run/pretrain/select/bank``.
+
+One experiment seed ``s`` lives in its own run directory ``<root>/<name>/seed_<s>/``::
+
+    experiment.json          the resolved config and its fingerprints (a run dir made by
+                             another config is refused)
+    candidates/<name>/       model.zip (pretrained π⁰) + candidate.json (spec, seed, time)
+    online/                  ActiveO2O's run dir (state, history, lineages, best policy)
+    tb/                      TensorBoard logs (pretraining and online, one folder per lineage)
+    bank/                    curve-bank recording: one JSON per lineage (resumable), bank.json
+    report.md, *.png         the report (``sb3-active report``)
+
+Steps are idempotent: a candidate already pretrained is skipped, an online stage that
+has spent its budget does nothing, a recorded lineage is not recorded again.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sb3_active.parallel import Job, run_jobs
+from sb3_active.zoo import CandidateSpec, ConfigError, ExperimentConfig, build_model
+
+__all__ = [
+    "ExperimentError",
+    "RunPaths",
+    "ensure_dataset",
+    "load_pretrained",
+    "prepare_run_dir",
+    "pretrain_candidate",
+    "pretrain_candidates",
+    "record_bank",
+    "run_experiment",
+    "run_paths",
+    "select",
+]
+
+#: config keys that decide what pretraining produces (a run dir with other values is refused)
+PRETRAIN_KEYS = ("env_id", "dataset", "candidates", "device")
+#: config keys that decide the online stage (a finished stage with other values is refused)
+ONLINE_KEYS = ("train_steps", "eval_steps", "eval_episodes", "rule", "rule_kwargs", "fixed_reset_seed", "pseudo_value")
+
+
+class ExperimentError(RuntimeError):
+    """An experiment cannot go on as asked; the message names the cause and the fix."""
+
+
+@dataclass(frozen=True)
+class RunPaths:
+    """Where one experiment seed keeps its files."""
+
+    root: Path
+
+    @property
+    def experiment_file(self) -> Path:
+        return self.root / "experiment.json"
+
+    @property
+    def candidates(self) -> Path:
+        return self.root / "candidates"
+
+    def candidate_dir(self, name: str) -> Path:
+        return self.candidates / name
+
+    def model_path(self, name: str) -> Path:
+        return self.candidate_dir(name) / "model.zip"
+
+    def candidate_file(self, name: str) -> Path:
+        return self.candidate_dir(name) / "candidate.json"
+
+    @property
+    def online(self) -> Path:
+        return self.root / "online"
+
+    @property
+    def tensorboard(self) -> Path:
+        return self.root / "tb"
+
+    @property
+    def bank(self) -> Path:
+        return self.root / "bank"
+
+    @property
+    def bank_file(self) -> Path:
+        return self.bank / "bank.json"
+
+    @property
+    def report(self) -> Path:
+        return self.root / "report.md"
+
+
+def run_paths(config: ExperimentConfig, seed: int, root: str | os.PathLike[str] = "runs") -> RunPaths:
+    """The run directory of experiment seed ``seed``: ``<root>/<name>/seed_<seed>``."""
+    return RunPaths(Path(root) / config.name / f"seed_{int(seed)}")
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    """Atomic JSON write (temp file + rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=str))
+    os.replace(tmp, path)
+
+
+def _say(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------- run directory
+def prepare_run_dir(config: ExperimentConfig, paths: RunPaths, seed: int) -> None:
+    """Create the run directory, or check that an existing one was made by the same config.
+
+    :raises ExperimentError: when the run dir holds candidates of another config
+    """
+    record = {
+        "version": 1,
+        "config_file": config.path,
+        "experiment": config.name,
+        "seed": int(seed),
+        "pretrain_fingerprint": config.fingerprint(PRETRAIN_KEYS),
+        "online_fingerprint": config.fingerprint(ONLINE_KEYS),
+        "config": config.to_dict(),
+    }
+    if paths.experiment_file.is_file():
+        old = json.loads(paths.experiment_file.read_text())
+        if old.get("pretrain_fingerprint") != record["pretrain_fingerprint"]:
+            raise ExperimentError(
+                f"Run directory {paths.root} was made by another config (env, dataset or candidates differ "
+                f"from '{config.name}' in {config.path}). Fix: use another --run-dir or experiment name, "
+                "or delete that directory."
+            )
+        if old.get("online_fingerprint") != record["online_fingerprint"] and paths.online.exists():
+            raise ExperimentError(
+                f"Run directory {paths.root} holds an online stage run with other settings "
+                f"({', '.join(ONLINE_KEYS)}). Fix: use another --run-dir, or delete {paths.online} "
+                "to select again with the new settings (the pretrained candidates are kept)."
+            )
+    paths.root.mkdir(parents=True, exist_ok=True)
+    _write_json(paths.experiment_file, record)
+
+
+def read_experiment(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """The ``experiment.json`` of a run directory."""
+    path = Path(run_dir) / "experiment.json"
+    if not path.is_file():
+        raise ExperimentError(
+            f"{run_dir} is not an sb3-active run directory (no experiment.json). "
+            "Fix: pass the seed folder written by `sb3-active run`, e.g. runs/<name>/seed_0."
+        )
+    return json.loads(path.read_text())
+
+
+# ---------------------------------------------------------------------------- dataset
+def _train_behavior_policy(config: ExperimentConfig, path: Path, progress_bar: bool) -> Path:
+    """Train the behaviour policy of a ``policy: train`` recipe (SB3 online RL), saved at ``path``."""
+    from sb3_active.data import make_env
+    from sb3_active.zoo import _stock_algorithms, resolve_hyperparams
+
+    recipe = config.dataset.collect
+    assert recipe is not None and recipe.train is not None
+    if path.is_file():
+        return path
+    env = make_env(config.env_id)
+    cls = _stock_algorithms()[recipe.train["algo"]]
+    kwargs = resolve_hyperparams(recipe.train["hyperparams"], int(env.action_space.shape[0]))
+    _say(f"Training a {recipe.train['algo']} behaviour policy on {config.env_id} for {recipe.train['steps']} steps")
+    model = cls("MlpPolicy", env, seed=recipe.seed, device="cpu", **kwargs)
+    model.learn(recipe.train["steps"], progress_bar=progress_bar)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(path)
+    env.close()
+    return path
+
+
+def ensure_dataset(
+    config: ExperimentConfig,
+    behavior_policy: str | None = None,
+    behavior_dir: str | os.PathLike[str] | None = None,
+    progress_bar: bool = False,
+) -> Any:
+    """Load the experiment's dataset, collecting it first with the config's recipe when it is missing.
+
+    :param behavior_policy: checkpoint path that overrides the recipe's ``policy``
+    :param behavior_dir: where a ``policy: train`` recipe saves its trained behaviour policy
+    :return: the ``OfflineData``
+    :raises ExperimentError: dataset missing and no recipe, or a recipe whose checkpoint is missing
+    """
+    from sb3_active.data import DatasetError, collect, dataset_exists, load_dataset
+
+    spec = config.dataset
+    is_path = os.path.exists(spec.id)
+    if not is_path and not dataset_exists(spec.id) and not spec.download:
+        recipe = spec.collect
+        if recipe is None and behavior_policy is None:
+            raise ExperimentError(
+                f"{config.path}: dataset '{spec.id}' is not in the local Minari root "
+                f"({os.environ.get('MINARI_DATASETS_PATH', '~/.minari/datasets')}) and experiment "
+                f"'{config.name}' has no dataset.collect recipe. Fix: build it with `sb3-active collect`, "
+                "add a collect: recipe, or set dataset.download: true for a remote Minari dataset."
+            )
+        policy: str = behavior_policy or (recipe.policy if recipe else "random")
+        n_steps = recipe.n_steps if recipe else None
+        if n_steps is None:
+            raise ExperimentError(f"{config.path}: dataset '{spec.id}' is missing; add dataset.collect.n_steps.")
+        if policy == "train":
+            where = Path(behavior_dir or Path("runs") / config.name) / "behavior_policy.zip"
+            policy = str(_train_behavior_policy(config, where, progress_bar))
+        elif policy != "random":
+            expanded = os.path.expanduser(os.path.expandvars(policy))
+            if "$" in expanded or not os.path.isfile(expanded):
+                raise ExperimentError(
+                    f"{config.path}: key '{config.name}.dataset.collect.policy': behaviour policy {policy!r} "
+                    f"not found (as {expanded!r}). Fix: set the environment variable it names, or pass "
+                    "--behavior-policy PATH to an SB3 checkpoint .zip."
+                )
+            policy = expanded
+        _say(f"Dataset '{spec.id}' is missing: collecting {n_steps} transitions on {config.env_id} with {policy}")
+        collect(
+            config.env_id,
+            policy=policy,
+            n_steps=n_steps,
+            dataset_id=spec.id,
+            seed=recipe.seed if recipe else 0,
+            deterministic=recipe.deterministic if recipe else False,
+            action_noise=recipe.action_noise if recipe else 0.0,
+            progress_bar=progress_bar,
+        )
+    try:
+        data = load_dataset(spec.id, download=spec.download)
+    except DatasetError as exc:
+        raise ExperimentError(f"{config.path}: experiment '{config.name}': {exc}") from None
+    recorded = getattr(data.env_spec, "id", None)
+    if recorded is not None and recorded != config.env_id:
+        raise ExperimentError(
+            f"{config.path}: key '{config.name}.env_id' is {config.env_id!r} but dataset '{spec.id}' was "
+            f"collected on {recorded!r}. Fix: set env_id: {recorded} or use a dataset of {config.env_id}."
+        )
+    return data
+
+
+def make_online_env(dataset_id: str, fixed_reset_seed: int | None, eval: bool = True) -> Any:
+    """The downstream task env of a dataset (picklable through ``functools.partial``)."""
+    from sb3_active.data import load_dataset
+
+    return load_dataset(dataset_id).make_env(eval=eval, fixed_reset_seed=fixed_reset_seed)
+
+
+def env_factory(config: ExperimentConfig, eval: bool) -> Callable[[], Any]:
+    """Zero-argument factory of the online (training or evaluation) env of an experiment."""
+    return functools.partial(make_online_env, config.dataset.id, config.fixed_reset_seed, eval)
+
+
+# ---------------------------------------------------------------------------- pretraining
+def pretrain_candidate(
+    spec: dict[str, Any],
+    dataset_id: str,
+    seed: int,
+    model_path: str,
+    tensorboard_log: str | None,
+    device: str = "auto",
+) -> dict[str, Any]:
+    """Job: build candidate ``spec`` on the dataset's env, pretrain it offline, save it atomically.
+
+    Runs in a worker process (local or Ray); the result depends only on the arguments.
+
+    :param spec: ``CandidateSpec.to_dict()``
+    :param model_path: where the pretrained model is saved (``.zip``)
+    :return: summary ``{"name", "algo", "seed", "pretrain_steps", "seconds", "model_path"}``
+    """
+    from sb3_active.data import load_dataset
+    from sb3_active.offline import pretrain
+
+    candidate = CandidateSpec.from_dict(spec)
+    data = load_dataset(dataset_id)
+    env = data.make_env(eval=False)
+    model = build_model(candidate, env, seed=seed, tensorboard_log=tensorboard_log, device=device)
+    start = time.perf_counter()
+    pretrain(model, data, candidate.pretrain_steps, progress_bar=False)
+    seconds = time.perf_counter() - start
+    path = Path(model_path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.zip")
+    model.save(tmp)
+    os.replace(tmp, path)
+    env.close()
+    return {
+        "name": candidate.name,
+        "algo": candidate.algo,
+        "seed": seed,
+        "pretrain_steps": candidate.pretrain_steps,
+        "seconds": seconds,
+        "model_path": str(path),
+    }
+
+
+def _progress(total: int, desc: str, unit: str, enabled: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, disable=not enabled, file=sys.stderr, dynamic_ncols=True)
+
+
+def pretrain_candidates(
+    config: ExperimentConfig,
+    seed: int,
+    paths: RunPaths,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    progress_bar: bool = True,
+) -> list[dict[str, Any]]:
+    """Pretrain every candidate not yet pretrained in ``paths``, in parallel jobs.
+
+    :return: one summary per candidate (config order), ``"skipped": True`` for those already done
+    """
+    summaries: list[dict[str, Any] | None] = [None] * len(config.candidates)
+    jobs: list[Job] = []
+    index_of_job: list[int] = []
+    for i, candidate in enumerate(config.candidates):
+        info_path = paths.candidate_file(candidate.name)
+        if paths.model_path(candidate.name).is_file() and info_path.is_file():
+            info = json.loads(info_path.read_text())
+            if info.get("spec") != candidate.to_dict():
+                raise ExperimentError(
+                    f"{info_path} was pretrained with another spec than candidate '{candidate.name}' of "
+                    f"{config.path}. Fix: use another --run-dir or delete {paths.candidate_dir(candidate.name)}."
+                )
+            summaries[i] = {**info["summary"], "skipped": True}
+            continue
+        jobs.append(
+            Job(
+                name=f"pretrain {candidate.name}",
+                function=pretrain_candidate,
+                kwargs={
+                    "spec": candidate.to_dict(),
+                    "dataset_id": config.dataset.id,
+                    "seed": config.candidate_seed(seed, i),
+                    "model_path": str(paths.model_path(candidate.name)),
+                    "tensorboard_log": str(paths.tensorboard / "pretrain" / candidate.name),
+                    "device": config.device,
+                },
+            )
+        )
+        index_of_job.append(i)
+    done = len(config.candidates) - len(jobs)
+    _say(
+        f"Pretraining {len(jobs)} of {len(config.candidates)} candidates"
+        + (f" ({done} already pretrained in {paths.candidates})" if done else "")
+        + (f" on backend '{backend}'" if jobs else "")
+    )
+    if jobs:
+        bar = _progress(len(jobs), "pretraining", "candidate", progress_bar)
+
+        def finished(j: int, summary: dict[str, Any]) -> None:
+            i = index_of_job[j]
+            candidate = config.candidates[i]
+            _write_json(paths.candidate_file(candidate.name), {"spec": candidate.to_dict(), "summary": summary})
+            summaries[i] = {**summary, "skipped": False}
+            bar.set_postfix_str(f"{candidate.name} {summary['seconds']:.0f}s")
+            bar.update(1)
+
+        try:
+            run_jobs(jobs, backend=backend, workers=workers, address=address, on_result=finished)
+        finally:
+            bar.close()
+    return [s for s in summaries if s is not None]
+
+
+def load_pretrained(config: ExperimentConfig, paths: RunPaths, data: Any, names: list[str] | None = None) -> dict[str, Any]:
+    """Load the pretrained candidates of a run dir, ready to fine-tune (offline data attached).
+
+    Our offline algorithms get ``set_offline_data(data)``; a stock SB3 model gets its replay
+    buffer refilled with the dataset (what its "pretraining" trained on).
+    """
+    from sb3_active.data import fill_replay_buffer
+    from sb3_active.zoo import algorithm_registry
+
+    registry = algorithm_registry()
+    missing = [c.name for c in config.candidates if not paths.model_path(c.name).is_file()]
+    if missing:
+        raise ExperimentError(
+            f"{paths.root}: candidates not pretrained yet: {', '.join(missing)}. "
+            f"Fix: run `sb3-active pretrain {config.path}` (or `sb3-active run`) first."
+        )
+    env = data.make_env(eval=False, fixed_reset_seed=config.fixed_reset_seed)
+    models: dict[str, Any] = {}
+    for candidate in config.candidates:
+        if names is not None and candidate.name not in names:
+            continue
+        cls = registry[candidate.algo]
+        model = cls.load(paths.model_path(candidate.name), env=env, device=config.device)
+        if hasattr(model, "set_offline_data"):
+            model.set_offline_data(data)
+        else:
+            fill_replay_buffer(model.replay_buffer, data)
+        models[candidate.name] = model
+    return models
+
+
+# ---------------------------------------------------------------------------- online stage
+def _selector_kwargs(config: ExperimentConfig, seed: int, paths: RunPaths) -> dict[str, Any]:
+    from sb3_active.strategies import make_rule
+
+    return {
+        "env": env_factory(config, eval=False),
+        "eval_env": env_factory(config, eval=True),
+        "rule": make_rule(config.rule, **config.rule_kwargs),
+        "train_steps": config.train_steps,
+        "eval_steps": config.eval_steps,
+        "eval_episodes": config.eval_episodes,
+        "run_dir": str(paths.online),
+        "tensorboard_log": str(paths.tensorboard / "online"),
+        "seed": int(seed),
+        "pseudo_value": config.pseudo_value,
+    }
+
+
+def _online_finished(paths: RunPaths) -> bool:
+    return paths.online.is_dir() and any(paths.online.iterdir())
+
+
+def select(
+    config: ExperimentConfig,
+    seed: int,
+    paths: RunPaths,
+    data: Any,
+    progress_bar: bool = True,
+) -> Any:
+    """Run (or resume) the online stage with ``ActiveO2O``; returns the selector."""
+    from sb3_active.active import ActiveO2O
+
+    if _online_finished(paths):
+        selector = ActiveO2O.load(str(paths.online))
+        _say(f"Resuming the online stage in {paths.online}")
+    else:
+        models = load_pretrained(config, paths, data)
+        selector = ActiveO2O(models, **_selector_kwargs(config, seed, paths))
+    _say(
+        f"Online stage: rule '{config.rule}', budget {config.budget} transitions = {config.n_iterations} "
+        f"iterations of {config.train_steps} train + {config.eval_steps} eval"
+    )
+    selector.learn(config.budget, progress_bar=progress_bar)
+    return selector
+
+
+# ---------------------------------------------------------------------------- curve bank
+def record_lineage_job(
+    spec: dict[str, Any],
+    index: int,
+    model_path: str,
+    config: dict[str, Any],
+    seed: int,
+    n_iterations: int,
+    out_path: str,
+) -> dict[str, Any]:
+    """Job: fine-tune one pretrained candidate alone for ``n_iterations`` and record its values.
+
+    :return: ``{"name", "index", "values": [v_0..v_N], ...}`` also written to ``out_path``
+    """
+    from sb3_active.active import record_lineage
+    from sb3_active.data import fill_replay_buffer, load_dataset
+    from sb3_active.zoo import algorithm_registry
+
+    candidate = CandidateSpec.from_dict(spec)
+    data = load_dataset(config["dataset"]["id"])
+    cls = algorithm_registry()[candidate.algo]
+    env = data.make_env(eval=False, fixed_reset_seed=config["fixed_reset_seed"])
+    model = cls.load(model_path, env=env, device=config["device"])
+    if hasattr(model, "set_offline_data"):
+        model.set_offline_data(data)
+    else:
+        fill_replay_buffer(model.replay_buffer, data)
+    start = time.perf_counter()
+    result = record_lineage(
+        model,
+        env=functools.partial(make_online_env, config["dataset"]["id"], config["fixed_reset_seed"], False),
+        eval_env=functools.partial(make_online_env, config["dataset"]["id"], config["fixed_reset_seed"], True),
+        n_iterations=n_iterations,
+        train_steps=config["train_steps"],
+        eval_steps=config["eval_steps"],
+        eval_episodes=config["eval_episodes"],
+        seed=seed,
+        lineage=index,
+    )
+    record = {
+        "name": candidate.name,
+        "index": index,
+        "seed": seed,
+        "n_iterations": n_iterations,
+        "seconds": time.perf_counter() - start,
+        **_lineage_record(result),
+    }
+    _write_json(Path(out_path), record)
+    return record
+
+
+def _lineage_record(result: Any) -> dict[str, Any]:
+    """``record_lineage``'s result as JSON: ``values`` (and ``true_values`` when it has them)."""
+    if isinstance(result, dict):
+        return {k: (list(map(float, v)) if k in ("values", "true_values") and v is not None else v) for k, v in result.items()}
+    values = getattr(result, "values", result)
+    record: dict[str, Any] = {"values": [float(x) for x in values]}
+    true_values = getattr(result, "true_values", None)
+    if true_values is not None:
+        record["true_values"] = [float(x) for x in true_values]
+    return record
+
+
+def record_bank(
+    config: ExperimentConfig,
+    seed: int,
+    paths: RunPaths,
+    data: Any,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    n_iterations: int | None = None,
+    progress_bar: bool = True,
+) -> Path:
+    """Record a curve bank: every candidate fine-tuned alone for N iterations (resumable, parallel).
+
+    :return: path of ``bank.json``
+    """
+    from sb3_active.bank import CurveBank
+    from sb3_active.data import random_policy_value
+
+    n = config.n_iterations if n_iterations is None else int(n_iterations)
+    load_pretrained(config, paths, data, names=[])  # checks every candidate is pretrained
+    records: list[dict[str, Any] | None] = [None] * len(config.candidates)
+    jobs: list[Job] = []
+    index_of_job: list[int] = []
+    for i, candidate in enumerate(config.candidates):
+        out = paths.bank / f"lineage_{i:03d}.json"
+        if out.is_file():
+            rec = json.loads(out.read_text())
+            if rec.get("name") == candidate.name and rec.get("n_iterations") == n and rec.get("seed") == seed:
+                records[i] = rec
+                continue
+        jobs.append(
+            Job(
+                name=f"record {candidate.name}",
+                function=record_lineage_job,
+                kwargs={
+                    "spec": candidate.to_dict(),
+                    "index": i,
+                    "model_path": str(paths.model_path(candidate.name)),
+                    "config": config.to_dict(),
+                    "seed": int(seed),
+                    "n_iterations": n,
+                    "out_path": str(out),
+                },
+            )
+        )
+        index_of_job.append(i)
+    _say(f"Recording {len(jobs)} of {len(config.candidates)} lineages for {n} iterations on backend '{backend}'")
+    if jobs:
+        bar = _progress(len(jobs), "curve bank", "lineage", progress_bar)
+
+        def finished(j: int, rec: dict[str, Any]) -> None:
+            records[index_of_job[j]] = rec
+            bar.set_postfix_str(f"{rec['name']} {rec['seconds']:.0f}s")
+            bar.update(1)
+
+        try:
+            run_jobs(jobs, backend=backend, workers=workers, address=address, on_result=finished)
+        finally:
+            bar.close()
+    assert all(r is not None for r in records)
+    pseudo_value = config.pseudo_value
+    if pseudo_value is None:
+        pseudo_value = float(random_policy_value(env_factory(config, eval=True)))
+    has_true = all("true_values" in r for r in records)  # type: ignore[operator]
+    bank = CurveBank(
+        values=[r["values"] for r in records],  # type: ignore[index]
+        true_values=[r["true_values"] for r in records] if has_true else None,  # type: ignore[index]
+        names=config.candidate_names,
+        configs=[c.to_dict() for c in config.candidates],
+        train_steps=config.train_steps,
+        eval_steps=config.eval_steps,
+        pseudo_value=pseudo_value,
+        env_id=config.env_id,
+        dataset_id=config.dataset.id,
+        seeds=[config.candidate_seed(seed, i) for i in range(len(config.candidates))],
+        metadata={"experiment": config.name, "config_file": config.path, "seed": int(seed)},
+    )
+    bank.save(str(paths.bank_file))
+    return paths.bank_file
+
+
+# ---------------------------------------------------------------------------- everything
+def run_experiment(
+    config: ExperimentConfig,
+    root: str | os.PathLike[str] = "runs",
+    seeds: list[int] | None = None,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    behavior_policy: str | None = None,
+    stages: tuple[str, ...] = ("pretrain", "select", "report"),
+    progress_bar: bool = True,
+) -> list[RunPaths]:
+    """Dataset -> pretraining -> online selection -> report, for every experiment seed.
+
+    :param stages: which of ``"pretrain"``, ``"select"``, ``"report"`` to run
+    :return: the run directories
+    """
+    from sb3_active.report import write_report
+
+    seeds = list(config.seeds) if seeds is None else seeds
+    unknown = [s for s in seeds if s not in config.seeds]
+    if unknown:
+        raise ConfigError(
+            f"{config.path}: --seed {unknown[0]} is not in key '{config.name}.seeds'. "
+            f"Allowed: {', '.join(map(str, config.seeds))}"
+        )
+    data = ensure_dataset(
+        config, behavior_policy=behavior_policy, behavior_dir=Path(root) / config.name, progress_bar=progress_bar
+    )
+    out: list[RunPaths] = []
+    for seed in seeds:
+        paths = run_paths(config, seed, root)
+        prepare_run_dir(config, paths, seed)
+        _say(f"== {config.name}, seed {seed}: {paths.root}")
+        if "pretrain" in stages:
+            pretrain_candidates(config, seed, paths, backend, workers, address, progress_bar)
+        if "select" in stages:
+            selector = select(config, seed, paths, data, progress_bar=progress_bar)
+            best = selector.best
+            _say(f"Best policy: {best}")
+        if "report" in stages:
+            report = write_report(paths.root)
+            tb = paths.tensorboard
+            print(f"Report:       {report}")
+            print(f"TensorBoard:  tensorboard --logdir {tb}")
+            best_path = _best_policy_path(paths)
+            if best_path is not None:
+                print(f"Chosen policy: {best_path}")
+        out.append(paths)
+    return out
+
+
+def _best_policy_path(paths: RunPaths) -> str | None:
+    """Path of the chosen (best) policy saved by the online stage, if any."""
+    from sb3_active.report import load_run
+
+    run = load_run(paths.root)
+    return run.best_path
+
+
+def clean_online(paths: RunPaths) -> None:
+    """Delete the online stage of a run dir (keeps the pretrained candidates)."""
+    shutil.rmtree(paths.online, ignore_errors=True)

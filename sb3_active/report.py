@@ -1,0 +1,514 @@
+"""Reports of runs and curve banks: ``report.md``, PNG plots (matplotlib, Agg) and a terminal table (rich).
+
+For a run directory (``sb3-active run``):
+
+* ``lineage_values.png``: every lineage's value estimate after each of its fine-tuning
+  iterations, against the transitions spent so far (training + evaluation), with the
+  points where selection switched lineage marked;
+* ``budget_per_candidate.png``: transitions allocated to each candidate;
+* ``best_value.png``: the best value estimate found so far against transitions spent.
+
+For a curve bank (``sb3-active replay``): ``bank_scores.png`` (every rule's normalized
+score, mean ± std over replay seeds) and ``bank_curves.png`` (the recorded curves).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "IterationRecord",
+    "RunRecord",
+    "load_run",
+    "print_run_table",
+    "replay_rules",
+    "write_bank_report",
+    "write_report",
+]
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """One online iteration, as the report needs it.
+
+    :param lineage: index of the lineage that ran
+    :param transitions: transitions spent by the whole run once this iteration finished
+    :param cost: transitions this iteration cost (training + evaluation)
+    :param value: the value estimate it produced
+    :param chosen_by: why the rule chose it ("init", "score", "round-robin", ...)
+    """
+
+    lineage: int
+    transitions: int
+    cost: int
+    value: float
+    chosen_by: str = ""
+
+
+@dataclass
+class RunRecord:
+    """What a run directory holds, in report form."""
+
+    run_dir: Path
+    experiment: dict[str, Any]
+    names: list[str]
+    candidates: list[dict[str, Any]]
+    history: list[IterationRecord] = field(default_factory=list)
+    best: dict[str, Any] | None = None
+    best_path: str | None = None
+    budget: int | None = None
+
+    @property
+    def transitions_per_lineage(self) -> np.ndarray:
+        spent = np.zeros(len(self.names), dtype=np.int64)
+        for rec in self.history:
+            spent[rec.lineage] += rec.cost
+        return spent
+
+
+# ---------------------------------------------------------------------------- reading a run dir
+def _first(d: dict[str, Any], *keys: str, default: Any = None) -> Any:
+    for k in keys:
+        if k in d and d[k] is not None:
+            return d[k]
+    return default
+
+
+def history_records(raw: Sequence[dict[str, Any]], names: Sequence[str], iteration_cost: int) -> list[IterationRecord]:
+    """Normalise ActiveO2O's history records (one dict per iteration) for the report."""
+    out: list[IterationRecord] = []
+    total = 0
+    for r in raw:
+        lineage = r.get("lineage")
+        if isinstance(lineage, str):
+            lineage = list(names).index(lineage)
+        lineage = int(_first(r, "lineage_index", default=lineage))
+        cost = int(_first(r, "cost", "transitions", "iteration_transitions", default=iteration_cost))
+        spent = _first(r, "transitions_spent", "total_transitions", "spent")
+        total = int(spent) if spent is not None else total + cost
+        out.append(
+            IterationRecord(
+                lineage=lineage,
+                transitions=total,
+                cost=cost,
+                value=float(_first(r, "value", "estimate", default=math.nan)),
+                chosen_by=str(_first(r, "chosen_by", default="")),
+            )
+        )
+    return out
+
+
+def _read_online(online: Path) -> tuple[list[dict[str, Any]], dict[str, Any] | None, str | None]:
+    """History, best record and best-policy path from ActiveO2O's run directory (without loading models)."""
+    history: list[dict[str, Any]] = []
+    best: dict[str, Any] | None = None
+    best_path: str | None = None
+    if not online.is_dir():
+        return history, best, best_path
+    for name in ("history.json", "history.jsonl"):
+        path = online / name
+        if path.is_file():
+            text = path.read_text()
+            if name.endswith(".jsonl"):
+                history = [json.loads(line) for line in text.splitlines() if line.strip()]
+            else:
+                loaded = json.loads(text)
+                history = loaded["history"] if isinstance(loaded, dict) else loaded
+            break
+    for name in ("state.json", "manager.json", "best.json"):
+        path = online / name
+        if path.is_file():
+            loaded = json.loads(path.read_text())
+            if not history and isinstance(loaded.get("history"), list):
+                history = loaded["history"]
+            cand = loaded.get("best") if name != "best.json" else loaded
+            if isinstance(cand, dict):
+                best = cand
+    if best is not None:
+        best_path = _first(best, "path", "policy_path", "model_path")
+    if best_path is None:
+        for candidate in sorted(online.glob("best*.zip")) + sorted(online.glob("best/*.zip")):
+            best_path = str(candidate)
+            break
+    relative = best_path is not None and not os.path.isabs(best_path) and not Path(best_path).exists()
+    if relative and (online / best_path).exists():
+        best_path = str(online / best_path)
+    return history, best, best_path
+
+
+def load_run(run_dir: str | os.PathLike[str]) -> RunRecord:
+    """Read a run directory written by ``sb3-active run`` (no model is loaded)."""
+    from sb3_active.experiment import RunPaths, read_experiment
+
+    paths = RunPaths(Path(run_dir))
+    experiment = read_experiment(paths.root)
+    config = experiment["config"]
+    names = [c["name"] for c in config["candidates"]]
+    candidates: list[dict[str, Any]] = []
+    for c in config["candidates"]:
+        info_path = paths.candidate_file(c["name"])
+        summary = json.loads(info_path.read_text())["summary"] if info_path.is_file() else {}
+        candidates.append({"name": c["name"], "algo": c["algo"], "grid_point": c["grid_point"], **summary})
+    raw_history, best, best_path = _read_online(paths.online)
+    history = history_records(raw_history, names, config["train_steps"] + config["eval_steps"])
+    if best is None and history:
+        i = int(np.argmax([h.value for h in history]))
+        best = {"value": history[i].value, "lineage": history[i].lineage}
+    return RunRecord(
+        run_dir=paths.root,
+        experiment=experiment,
+        names=names,
+        candidates=candidates,
+        history=history,
+        best=best,
+        best_path=best_path,
+        budget=config["budget"],
+    )
+
+
+# ---------------------------------------------------------------------------- plots
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_lineage_values(run: RunRecord, path: Path) -> Path:
+    """Each lineage's value vs transitions spent, with the selection's switch points."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    colors = plt.get_cmap("tab20" if len(run.names) > 10 else "tab10")
+    for i, name in enumerate(run.names):
+        xs = [h.transitions for h in run.history if h.lineage == i]
+        ys = [h.value for h in run.history if h.lineage == i]
+        if xs:
+            ax.plot(xs, ys, marker="o", ms=3, lw=1.2, color=colors(i % colors.N), label=name)
+    switches = [
+        h for prev, h in zip(run.history, run.history[1:]) if h.lineage != prev.lineage
+    ]
+    if switches:
+        ax.scatter(
+            [h.transitions - h.cost for h in switches],
+            [h.value for h in switches],
+            marker="x",
+            s=40,
+            color="black",
+            zorder=5,
+            label="switch (next lineage)",
+        )
+        for h in switches:
+            ax.axvline(h.transitions - h.cost, color="grey", lw=0.5, ls=":", zorder=0)
+    if run.best is not None and run.best.get("value") is not None and run.history:
+        best_value = float(run.best["value"])
+        found = [h for h in run.history if h.value == best_value]
+        if found:
+            ax.scatter([found[0].transitions], [best_value], marker="*", s=160, color="gold", edgecolor="black",
+                       zorder=6, label="returned policy")
+    ax.set_xlabel("transitions spent (training + evaluation)")
+    ax.set_ylabel("value estimate (return)")
+    ax.set_title("Value of each lineage during the online stage")
+    ax.grid(alpha=0.3)
+    if run.history:
+        ax.legend(fontsize=7, loc="best", ncol=2 if len(run.names) > 6 else 1)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_budget(run: RunRecord, path: Path) -> Path:
+    """Transitions allocated to each candidate (horizontal bars)."""
+    plt = _pyplot()
+    spent = run.transitions_per_lineage
+    fig, ax = plt.subplots(figsize=(8, max(2.5, 0.35 * len(run.names) + 1)))
+    y = np.arange(len(run.names))
+    ax.barh(y, spent, color="tab:blue")
+    ax.set_yticks(y, run.names, fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlabel("transitions allocated")
+    total = int(spent.sum())
+    ax.set_title(f"Budget per candidate ({total} of {run.budget} transitions spent)")
+    ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_best_value(run: RunRecord, path: Path) -> Path:
+    """Best value estimate found so far vs transitions spent."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4))
+    if run.history:
+        xs = [h.transitions for h in run.history]
+        best = np.maximum.accumulate([h.value for h in run.history])
+        ax.step(xs, best, where="post", color="tab:green")
+        ax.scatter(xs, best, s=8, color="tab:green")
+    ax.set_xlabel("transitions spent (training + evaluation)")
+    ax.set_ylabel("best value so far")
+    ax.set_title("Best value found over time")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------- tables
+def candidate_rows(run: RunRecord) -> list[dict[str, Any]]:
+    """One row per candidate: name, algorithm, pretraining time, iterations, transitions, last/best value."""
+    spent = run.transitions_per_lineage
+    rows = []
+    for i, c in enumerate(run.candidates):
+        values = [h.value for h in run.history if h.lineage == i]
+        rows.append(
+            {
+                "candidate": c["name"],
+                "algo": c["algo"],
+                "pretrain s": f"{c['seconds']:.1f}" if "seconds" in c else "-",
+                "iterations": len(values),
+                "transitions": int(spent[i]),
+                "last value": f"{values[-1]:.2f}" if values else "-",
+                "best value": f"{max(values):.2f}" if values else "-",
+            }
+        )
+    return rows
+
+
+def _markdown_table(rows: list[dict[str, Any]]) -> str:
+    if not rows:
+        return "(none)\n"
+    keys = list(rows[0])
+    lines = ["| " + " | ".join(keys) + " |", "|" + "|".join("---" for _ in keys) + "|"]
+    lines += ["| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _rich_table(title: str, rows: list[dict[str, Any]]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    if rows:
+        for k in rows[0]:
+            table.add_column(k, justify="left" if k in ("candidate", "algo", "rule") else "right")
+        for r in rows:
+            table.add_row(*(str(v) for v in r.values()))
+    Console(stderr=False).print(table)
+
+
+def print_run_table(run: RunRecord) -> None:
+    """The candidate summary of a run as a rich table in the terminal."""
+    best = run.best or {}
+    title = f"{run.experiment['experiment']} (seed {run.experiment['seed']})"
+    if best:
+        lineage = best.get("lineage")
+        name = run.names[lineage] if isinstance(lineage, int) and 0 <= lineage < len(run.names) else lineage
+        title += f" — returned: {name}, iteration {best.get('iteration', '?')}, value {best.get('value')}"
+    _rich_table(title, candidate_rows(run))
+
+
+def _best_line(run: RunRecord) -> str:
+    if not run.best:
+        return "No online iteration has run yet."
+    lineage = run.best.get("lineage")
+    name = run.names[lineage] if isinstance(lineage, int) and 0 <= lineage < len(run.names) else str(lineage)
+    line = (
+        f"Returned policy: **{name}** (lineage {lineage}) after {run.best.get('iteration', '?')} fine-tuning "
+        f"iterations, value estimate **{float(run.best['value']):.3f}**."
+    )
+    if run.best_path:
+        line += f" Saved at `{run.best_path}`."
+    return line
+
+
+def write_report(run_dir: str | os.PathLike[str], print_table: bool = True) -> Path:
+    """Write ``report.md`` and the PNG plots of a run directory; returns the report's path."""
+    run = load_run(run_dir)
+    root = run.run_dir
+    cfg = run.experiment["config"]
+    plots = {
+        "lineage_values.png": plot_lineage_values(run, root / "lineage_values.png"),
+        "budget_per_candidate.png": plot_budget(run, root / "budget_per_candidate.png"),
+        "best_value.png": plot_best_value(run, root / "best_value.png"),
+    }
+    spent = int(run.transitions_per_lineage.sum())
+    n_iter = cfg["budget"] // (cfg["train_steps"] + cfg["eval_steps"])
+    switches = sum(1 for a, b in zip(run.history, run.history[1:]) if a.lineage != b.lineage)
+    lines = [
+        f"# {run.experiment['experiment']} — seed {run.experiment['seed']}",
+        "",
+        f"- config: `{run.experiment['config_file']}`; env `{cfg['env_id']}`, dataset `{cfg['dataset']['id']}`",
+        f"- {len(run.names)} candidates; rule `{cfg['rule']}` {cfg['rule_kwargs'] or ''}",
+        (f"- budget {cfg['budget']} transitions = {n_iter} iterations of {cfg['train_steps']} train + "
+        f"{cfg['eval_steps']} eval; spent {spent} in {len(run.history)} iterations, {switches} switches"),
+        f"- TensorBoard: `tensorboard --logdir {root / 'tb'}`",
+        "",
+        _best_line(run),
+        "",
+        "## Candidates",
+        "",
+        _markdown_table(candidate_rows(run)),
+        "## Value of each lineage",
+        "",
+        "![lineage values](lineage_values.png)",
+        "",
+        "Black crosses mark where the rule switched to another lineage; the star is the returned policy.",
+        "",
+        "## Budget per candidate",
+        "",
+        "![budget](budget_per_candidate.png)",
+        "",
+        "## Best value over time",
+        "",
+        "![best value](best_value.png)",
+        "",
+        "## Iterations",
+        "",
+        _markdown_table(
+            [
+                {
+                    "#": k + 1,
+                    "lineage": run.names[h.lineage],
+                    "chosen by": h.chosen_by,
+                    "value": f"{h.value:.3f}",
+                    "transitions spent": h.transitions,
+                }
+                for k, h in enumerate(run.history)
+            ]
+        ),
+    ]
+    path = root / "report.md"
+    path.write_text("\n".join(lines))
+    assert all(p.is_file() for p in plots.values())
+    if print_table:
+        print_run_table(run)
+    return path
+
+
+# ---------------------------------------------------------------------------- curve banks
+def replay_rules(bank: Any, rules: Sequence[str], seeds: Sequence[int] = (0,), rule_kwargs: dict[str, dict] | None = None) -> list[dict[str, Any]]:
+    """Replay every rule on a curve bank for every seed.
+
+    :return: one row per rule: mean and std over seeds of the normalized score, regret and value
+    """
+    from sb3_active.bank import replay
+    from sb3_active.strategies import make_rule
+
+    rows = []
+    for name in rules:
+        outcomes = [replay(make_rule(name, **(rule_kwargs or {}).get(name, {})), bank, seed=int(s)) for s in seeds]
+        scores = np.array([o.normalized_score for o in outcomes], dtype=float)
+        regrets = np.array([o.regret for o in outcomes], dtype=float)
+        values = np.array([o.value for o in outcomes], dtype=float)
+        rows.append(
+            {
+                "rule": name,
+                "score mean": float(np.mean(scores)),
+                "score std": float(np.std(scores)),
+                "regret mean": float(np.mean(regrets)),
+                "value mean": float(np.mean(values)),
+                "transitions": int(np.mean([o.transitions_spent for o in outcomes])),
+                "returned": [list(o.returned) for o in outcomes],
+                "seeds": list(map(int, seeds)),
+            }
+        )
+    return rows
+
+
+def plot_bank_scores(rows: list[dict[str, Any]], path: Path) -> Path:
+    """Every rule's normalized score (mean ± std over replay seeds)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(max(5, 0.9 * len(rows) + 2), 4))
+    x = np.arange(len(rows))
+    means = [r["score mean"] for r in rows]
+    stds = [r["score std"] for r in rows]
+    ax.bar(x, means, yerr=stds, capsize=4, color="tab:purple")
+    ax.set_xticks(x, [r["rule"] for r in rows])
+    ax.axhline(100, color="grey", ls="--", lw=0.8)
+    ax.set_ylabel("normalized score (100 = oracle)")
+    ax.set_title("Rules replayed on the curve bank")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_bank_curves(bank: Any, path: Path) -> Path:
+    """The recorded value curves of every lineage (iteration 0 = pretrained)."""
+    plt = _pyplot()
+    values = np.asarray(bank.values, dtype=float)
+    names = bank.names or [f"lineage_{i}" for i in range(len(values))]
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for i, curve in enumerate(values):
+        ax.plot(np.arange(len(curve)), curve, marker="o", ms=2, lw=1, label=names[i])
+    if bank.pseudo_value is not None:
+        ax.axhline(bank.pseudo_value, color="grey", ls=":", lw=0.8, label="random policy (v_R)")
+    ax.set_xlabel("fine-tuning iteration j")
+    ax.set_ylabel("value estimate")
+    ax.set_title("Curve bank")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2 if len(values) > 6 else 1)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_bank_report(
+    bank_path: str | os.PathLike[str],
+    rules: Sequence[str],
+    seeds: Sequence[int] = (0,),
+    out_dir: str | os.PathLike[str] | None = None,
+    print_table: bool = True,
+) -> Path:
+    """Replay ``rules`` on a saved curve bank and write ``bank_report.md`` + plots + ``replay.json``."""
+    from sb3_active.bank import CurveBank
+
+    bank = CurveBank.load(bank_path)
+    out = Path(out_dir) if out_dir is not None else Path(bank_path).parent
+    out.mkdir(parents=True, exist_ok=True)
+    rows = replay_rules(bank, rules, seeds)
+    (out / "replay.json").write_text(json.dumps(rows, indent=2))
+    plot_bank_scores(rows, out / "bank_scores.png")
+    plot_bank_curves(bank, out / "bank_curves.png")
+    table = [
+        {
+            "rule": r["rule"],
+            "normalized score": f"{r['score mean']:.1f} ± {r['score std']:.1f}",
+            "regret": f"{r['regret mean']:.3f}",
+            "value": f"{r['value mean']:.3f}",
+            "transitions": r["transitions"],
+        }
+        for r in rows
+    ]
+    lines = [
+        f"# Curve bank `{bank_path}`",
+        "",
+        (f"- {bank.n_lineages} lineages × {bank.n_iterations} iterations of {bank.train_steps} train + "
+        f"{bank.eval_steps} eval; env `{bank.env_id}`, dataset `{bank.dataset_id}`; v_R = {bank.pseudo_value}"),
+        f"- oracle value {bank.oracle():.3f}; replay seeds {list(map(int, seeds))}",
+        "",
+        _markdown_table(table),
+        "![scores](bank_scores.png)",
+        "",
+        "![curves](bank_curves.png)",
+        "",
+    ]
+    path = out / "bank_report.md"
+    path.write_text("\n".join(lines))
+    if print_table:
+        _rich_table(f"Replay on {bank_path}", table)
+    return path
