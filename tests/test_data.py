@@ -307,3 +307,18 @@ def test_collect_cli_and_datasets_listing(tmp_path) -> None:
     listing = subprocess.run([*cmd, "datasets"], capture_output=True, text=True, env=env, check=False)
     assert listing.returncode == 0, listing.stderr
     assert "test/pendulum/cli-v0" in listing.stdout and "120" in listing.stdout
+
+
+def test_train_behavior_then_collect_from_it(tmp_path) -> None:
+    out = tmp_path / "behavior" / "Pendulum-v1"
+    cmd = [sys.executable, "-m", "sb3_active.data.cli", "train-behavior", "Pendulum-v1", "--out", str(out),
+           "--snapshot", "simple=150", "--snapshot", "medium=300", "--learning-starts", "100",
+           "--eval-episodes", "1", "--no-progress"]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    assert done.returncode == 0, done.stderr
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["level"] for r in log] == ["simple", "medium"] and log[1]["sac_training_steps"] == 300
+    simple = SAC.load(out / "simple.zip")
+    assert simple.num_timesteps == 150
+    collect("Pendulum-v1", str(out / "medium.zip"), 50, "test/pendulum/trained-v0", seed=0)
+    assert "SAC checkpoint medium.zip" in load_dataset("test/pendulum/trained-v0").metadata["behavior_policy"]

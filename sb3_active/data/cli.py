@@ -37,8 +37,30 @@ def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--eval-env", default=None, help="env id recorded as the dataset's evaluation env")
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset with the same id")
+    p.add_argument("--if-missing", action="store_true",
+                   help="do nothing (exit 0) if the dataset already exists: makes recipes resumable")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=_collect)
+
+    b = subparsers.add_parser(
+        "train-behavior",
+        help="train SAC behaviour policies (snapshots at given steps) to collect datasets from",
+        description=(
+            "Train SB3 SAC with default hyperparameters on ENV and save OUT/<level>.zip when training reaches "
+            "each --snapshot LEVEL=STEPS, plus OUT/log.jsonl with their evaluation returns. The result is a "
+            "behaviour folder for `collect --policy OUT/<level>.zip` and benchmarks/make_datasets.sh."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    b.add_argument("env", help="Gymnasium env id")
+    b.add_argument("--out", required=True, help="folder for the checkpoints and log.jsonl")
+    b.add_argument("--snapshot", action="append", required=True, metavar="LEVEL=STEPS",
+                   help="a level name and the SAC training steps to save it at (repeatable)")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--eval-episodes", type=int, default=10)
+    b.add_argument("--learning-starts", type=int, default=None, help="override SAC's learning_starts")
+    b.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    b.set_defaults(func=_train_behavior)
 
     d = subparsers.add_parser(
         "datasets",
@@ -50,8 +72,11 @@ def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _collect(args: argparse.Namespace) -> int:
-    from sb3_active.data import collect, load_dataset
+    from sb3_active.data import collect, dataset_exists, load_dataset
 
+    if args.if_missing and not args.overwrite and dataset_exists(args.dataset_id):
+        print(f"{args.dataset_id} exists already: skipped")
+        return 0
     dataset_id = collect(
         args.env,
         policy=args.policy,
@@ -72,6 +97,23 @@ def _collect(args: argparse.Namespace) -> int:
         f"behaviour mean return {meta['behavior_mean_return']:.1f}, "
         f"random-policy return (ref_min_score) {meta['ref_min_score']:.1f}"
     )
+    return 0
+
+
+def _train_behavior(args: argparse.Namespace) -> int:
+    from sb3_active.data.behavior import train_behavior_policy
+
+    snapshots = {}
+    for item in args.snapshot:
+        level, sep, steps = item.partition("=")
+        if not sep or not steps.isdigit():
+            raise ValueError(f"--snapshot must look like LEVEL=STEPS (e.g. medium=90000), got '{item}'")
+        snapshots[level] = int(steps)
+    kwargs = {} if args.learning_starts is None else {"learning_starts": args.learning_starts}
+    saved = train_behavior_policy(args.env, args.out, snapshots, seed=args.seed, eval_episodes=args.eval_episodes,
+                                  progress_bar=not args.no_progress, **kwargs)
+    for level, path in saved.items():
+        print(f"{level}: {path}")
     return 0
 
 

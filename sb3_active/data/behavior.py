@@ -1,0 +1,78 @@
+"""Training behaviour policies, for building datasets where no checkpoint is at hand.
+
+``train_behavior_policy`` trains SB3's ``SAC("MlpPolicy", env, seed=...)`` with
+default hyperparameters (the recipe of the mini-suite checkpoints) and saves a
+snapshot at each requested number of training steps, with a ``log.jsonl`` of
+their evaluation returns — the same layout ``benchmarks/make_datasets.sh`` reads.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_active.data.envs import make_env
+
+
+class _SnapshotCallback(BaseCallback):
+    """Saves the model when ``num_timesteps`` reaches each snapshot's step count."""
+
+    def __init__(self, snapshots: dict[str, int], out_dir: Path) -> None:
+        super().__init__()
+        self.pending = sorted(snapshots.items(), key=lambda kv: kv[1])
+        self.out_dir = out_dir
+        self.saved: dict[str, Path] = {}
+
+    def _on_step(self) -> bool:
+        while self.pending and self.num_timesteps >= self.pending[0][1]:
+            level, _ = self.pending.pop(0)
+            path = self.out_dir / f"{level}.zip"
+            self.model.save(path)
+            self.saved[level] = path
+        return True
+
+
+def train_behavior_policy(
+    env_id: str,
+    out_dir: str | Path,
+    snapshots: dict[str, int],
+    seed: int = 0,
+    eval_episodes: int = 10,
+    progress_bar: bool = False,
+    **sac_kwargs: Any,
+) -> dict[str, Path]:
+    """Train SAC on ``env_id`` and save ``<out_dir>/<level>.zip`` at each snapshot.
+
+    :param snapshots: level name -> SAC training steps, e.g. ``{"simple": 30_000, "medium": 90_000}``
+    :param eval_episodes: episodes (random starts) of the returns written to ``log.jsonl``
+    :param sac_kwargs: overrides of SAC's default hyperparameters
+    :return: level -> checkpoint path
+    """
+    from stable_baselines3 import SAC
+
+    if not snapshots or min(snapshots.values()) < 1:
+        raise ValueError(f"snapshots must map level names to positive step counts, got {snapshots}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    env = make_env(env_id)
+    model = SAC("MlpPolicy", env, seed=seed, **sac_kwargs)
+    callback = _SnapshotCallback(snapshots, out)
+    model.learn(max(snapshots.values()), callback=callback, progress_bar=progress_bar)
+    lines = []
+    for level, steps in sorted(snapshots.items(), key=lambda kv: kv[1]):
+        snapshot = SAC.load(callback.saved[level], device="cpu")
+        record: dict[str, Any] = {"level": level, "file": f"{level}.zip", "sac_training_steps": steps}
+        for mode, deterministic in (("deterministic", True), ("stochastic", False)):
+            eval_env = make_env(env_id)
+            eval_env.reset(seed=seed + 1000)
+            returns, _ = evaluate_policy(snapshot, eval_env, n_eval_episodes=eval_episodes,
+                                         deterministic=deterministic, return_episode_rewards=True)
+            record[f"mean_return_{mode}"] = round(float(np.mean(returns)), 1)
+        lines.append(json.dumps(record))
+    (out / "log.jsonl").write_text("\n".join(lines) + "\n")
+    return callback.saved
