@@ -203,6 +203,11 @@ def collect(
 
     from minari.data_collector import EpisodeBuffer
 
+    # Batch-1 inference: one torch thread is ~15x faster than several when cores are shared.
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     buffers: list[EpisodeBuffer] = []
     complete_returns: list[float] = []
     steps_done = 0
@@ -242,6 +247,7 @@ def collect(
     finally:
         bar.close()
         env.close()
+        torch.set_num_threads(threads)
 
     all_returns = [float(np.sum(b.rewards)) for b in buffers]
     mean_return = float(np.mean(complete_returns)) if complete_returns else float(np.mean(all_returns))
