@@ -1,0 +1,225 @@
+"""Quality of the pretrained policies: return after ``pretrain`` vs the dataset's and a random policy's.
+
+Issue 3, "Benchmarks / Quality": pretrain each algorithm of ``sb3_active.offline``
+on the mini-suite datasets (``sb3active/inverted-double-pendulum/medium-v0``,
+``sb3active/hopper/medium-v0``, built by ``make datasets``) for a fixed number of
+gradient steps, with each class's own defaults, and report the pretrained policy's
+mean return (deterministic actions, ``--episodes`` episodes with reset seeds
+10000, 10001, ...) next to the dataset's mean episode return (its behaviour policy)
+and the random-policy return. A return far below the dataset's average means a
+bug, not bad luck. The return is also measured at ``--evals`` evenly spaced points
+during pretraining (the learning curve).
+
+Resumable: one JSON per algorithm × dataset in
+``benchmarks/results/offline_quality_runs/``; finished ones (same steps, episodes,
+seed) are skipped. The table ``benchmarks/results/offline_quality.{md,json}`` is
+rebuilt from all run files after every run (``--table-only``: just rebuild it).
+
+Usage::
+
+    .venv/bin/python benchmarks/offline_quality.py sb3active/inverted-double-pendulum/medium-v0 \\
+        sb3active/hopper/medium-v0 --steps 20000
+    nohup nice .venv/bin/python benchmarks/offline_quality.py ... > benchmarks/work/quality.log 2>&1 &
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+BENCH_DIR = Path(__file__).resolve().parent
+ROOT = BENCH_DIR.parent
+RESULTS = BENCH_DIR / "results"
+RUNS = RESULTS / "offline_quality_runs"
+ALGOS = ("iql", "cql", "calql", "rebrac", "awac", "td3bc")
+LABELS = {
+    "iql": "IQL",
+    "cql": "CQL",
+    "calql": "Cal-QL",
+    "rebrac": "ReBRAC",
+    "awac": "AWAC",
+    "td3bc": "TD3+BC",
+}
+EVAL_SEED = 10_000
+
+
+def evaluate(model: Any, env: Any, episodes: int, seed: int = EVAL_SEED) -> list[float]:
+    """Undiscounted returns of ``episodes`` deterministic episodes, reset seeds ``seed + e``."""
+    returns = []
+    for e in range(episodes):
+        obs, _ = env.reset(seed=seed + e)
+        total, done = 0.0, False
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return returns
+
+
+def run_file(dataset_id: str, algo: str) -> Path:
+    return RUNS / f"{dataset_id.replace('/', '__')}__{algo}.json"
+
+
+def run_one(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[str, Any]:
+    import torch
+
+    from sb3_active.data import load_dataset, random_policy_value
+    from sb3_active.offline import ALGORITHMS
+
+    torch.manual_seed(args.seed)
+    data = load_dataset(dataset_id)
+    env = data.make_env(eval=True)
+    model = ALGORITHMS[algo]("MlpPolicy", env, seed=args.seed, verbose=0, device="cpu")
+    curve = []
+    done_steps = 0
+    t0 = time.perf_counter()
+    train_seconds = 0.0
+    checkpoints = sorted({round(args.steps * (k + 1) / args.evals) for k in range(args.evals)})
+    for target in checkpoints:
+        t1 = time.perf_counter()
+        model.pretrain(data, gradient_steps=target - done_steps, log_interval=10**9)
+        train_seconds += time.perf_counter() - t1
+        done_steps = target
+        returns = evaluate(model, env, args.episodes)
+        curve.append({"steps": done_steps, "mean_return": float(np.mean(returns)), "returns": returns})
+        print(f"  {LABELS[algo]} {dataset_id} step {done_steps}: return {np.mean(returns):.1f}", flush=True)
+    meta = data.metadata
+    returns_all = data.episode_returns()
+    dataset_mean = float(meta.get("behavior_mean_return", np.mean(returns_all)))
+    random_return = meta.get("ref_min_score")
+    if random_return is None:
+        random_return = random_policy_value(
+            data.env_spec.id if data.env_spec is not None else env, n_episodes=10
+        )
+    final = curve[-1]
+    denominator = dataset_mean - float(random_return)
+    return {
+        "dataset_id": dataset_id,
+        "algo": algo,
+        "steps": args.steps,
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "mean_return": final["mean_return"],
+        "std_return": float(np.std(final["returns"])),
+        "returns": final["returns"],
+        "curve": curve,
+        "dataset_mean_return": dataset_mean,
+        "dataset_episodes": len(returns_all),
+        "dataset_transitions": data.n_transitions,
+        "random_return": float(random_return),
+        "normalized_vs_dataset": 100.0 * (final["mean_return"] - float(random_return)) / denominator
+        if denominator
+        else None,
+        "pretrain_seconds": train_seconds,
+        "steps_per_second": args.steps / train_seconds if train_seconds else None,
+        "total_seconds": time.perf_counter() - t0,
+        "batch_size": getattr(model, "batch_size", None),
+        "model_class": type(model).__name__,
+        "torch_threads": torch.get_num_threads(),
+        "load_average": os.getloadavg(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "command": "cd " + shlex.quote(str(ROOT)) + " && " + shlex.join([".venv/bin/python", *sys.argv]),
+    }
+
+
+def build_table(runs: list[dict[str, Any]]) -> str:
+    lines = [
+        "# Quality of the pretrained policies (offline only, no online fine-tuning)",
+        "",
+        (
+            "Each algorithm of `sb3_active.offline` with its own defaults, pretrained for the stated number of "
+            "gradient steps on the dataset; return = mean over deterministic episodes with reset seeds "
+            f"{EVAL_SEED}, {EVAL_SEED + 1}, ...; dataset return = its behaviour policy's mean episode return "
+            "(complete episodes, from the dataset metadata); random = uniformly random policy. "
+            "normalized = 100 · (return − random) / (dataset − random): 100 = as good as the data."
+        ),
+        "",
+    ]
+    commands = sorted({r["command"] for r in runs})
+    lines += ["Command(s): " + "; ".join(f"`{c}`" for c in commands), ""]
+    lines += [
+        (
+            "| dataset | algorithm | steps | return (mean ± std, episodes) | dataset return | random return "
+            "| normalized | curve (steps: return) | pretrain steps/s |"
+        ),
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(
+        runs, key=lambda r: (r["dataset_id"], ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 99)
+    ):
+        curve = ", ".join(f"{c['steps'] // 1000}K: {c['mean_return']:.0f}" for c in r["curve"])
+        norm = r.get("normalized_vs_dataset")
+        sps = r.get("steps_per_second")
+        lines.append(
+            f"| {r['dataset_id']} | {LABELS.get(r['algo'], r['algo'])} | {r['steps']:,} "
+            f"| {r['mean_return']:.1f} ± {r['std_return']:.1f} ({r['episodes']}) | {r['dataset_mean_return']:.1f} "
+            f"| {r['random_return']:.1f} | {'n/a' if norm is None else f'{norm:.0f}'} | {curve} "
+            f"| {'n/a' if sps is None else f'{sps:.1f}'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_table(notes: str = "") -> None:
+    runs = [json.loads(p.read_text()) for p in sorted(RUNS.glob("*.json"))]
+    table = build_table(runs)
+    if notes:
+        table += "\n## Notes\n\n" + notes + "\n"
+    (RESULTS / "offline_quality.md").write_text(table)
+    (RESULTS / "offline_quality.json").write_text(json.dumps(runs, indent=1) + "\n")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("datasets", nargs="*", help="Minari dataset ids or paths")
+    parser.add_argument("--steps", type=int, default=20_000, help="pretraining gradient steps per algorithm")
+    parser.add_argument("--algos", default=",".join(ALGOS))
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument(
+        "--evals", type=int, default=4, help="evaluations during pretraining (the last at --steps)"
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (the machine is shared)")
+    parser.add_argument("--force", action="store_true", help="re-run finished algorithm x dataset pairs")
+    parser.add_argument("--table-only", action="store_true")
+    parser.add_argument("--notes", default="", help="text for the Notes section of the table")
+    args = parser.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    RUNS.mkdir(parents=True, exist_ok=True)
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    if not args.table_only:
+        for dataset_id in args.datasets:
+            for algo in algos:
+                path = run_file(dataset_id, algo)
+                if path.exists() and not args.force:
+                    old = json.loads(path.read_text())
+                    if (old["steps"], old["episodes"], old["seed"]) == (args.steps, args.episodes, args.seed):
+                        print(f"skip {dataset_id} {algo}: done ({old['mean_return']:.1f})", flush=True)
+                        continue
+                print(f"run {dataset_id} {algo} ({args.steps} steps)", flush=True)
+                try:
+                    result = run_one(dataset_id, algo, args)
+                except Exception as exc:  # noqa: BLE001 (one failing algorithm must not stop the others)
+                    print(f"FAILED {dataset_id} {algo}: {type(exc).__name__}: {exc}", flush=True)
+                    continue
+                tmp = path.with_suffix(".tmp")
+                tmp.write_text(json.dumps(result, indent=1) + "\n")
+                tmp.replace(path)
+                write_table(args.notes)
+    write_table(args.notes)
+    print((RESULTS / "offline_quality.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
