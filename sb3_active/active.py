@@ -1,0 +1,409 @@
+"""``ActiveO2O``: budget-aware online selection and fine-tuning of SB3 models (SPEC §1, online stage).
+
+::
+
+    from sb3_active import ActiveO2O
+
+    selector = ActiveO2O(models, env="Hopper-v5", rule="active", window=3, train_steps=4000,
+                         eval_steps=1000, run_dir="runs/hopper", tensorboard_log="runs/hopper/tb", seed=0)
+    best_model = selector.learn(budget=1_000_000, progress_bar=True)
+    selector.history   # one record per iteration
+    selector.best      # value, lineage, iteration, path of the saved policy
+    ActiveO2O.load("runs/hopper").learn(budget=1_000_000)   # resumes
+
+``models`` are SB3 off-policy models (stock SAC/TD3/TQC, or ``sb3_active.offline``'s),
+usually pretrained offline; each becomes one lineage, fine-tuned in place, in its own env
+copy with its own replay buffer and RNG streams (``sb3_active.lineage``). Every transition,
+training or evaluation, is charged to one budget; the loop, persistence and resume are
+``sb3_active.manager.ActiveSelectionManager``'s.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import warnings
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from gymnasium.envs.registration import EnvSpec
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_active.callbacks.tensorboard import LineageTensorBoardCallback, SelectionCallback
+from sb3_active.lineage import (
+    EnvFactory,
+    EvaluationProtocol,
+    Lineage,
+    LineageError,
+    _make_checked,
+    check_model,
+    class_path,
+    lineage_names,
+    policy_fingerprint,
+    record_curve_bank,
+    record_lineage,
+    resolve_env_factories,
+)
+from sb3_active.manager import (
+    RUN_FORMAT,
+    RUN_VERSION,
+    ActiveSelectionManager,
+    RunDirError,
+    config_differences,
+    restore_lineages,
+)
+from sb3_active.strategies import SelectionRule, make_rule
+
+__all__ = ["ActiveO2O", "LineageError", "RunDirError", "record_curve_bank", "record_lineage"]
+
+EnvLike = str | EnvSpec | EnvFactory
+
+
+def _build_rule(rule: str | SelectionRule, window: int | None, rule_kwargs: Mapping[str, Any] | None) -> SelectionRule:
+    params = dict(rule_kwargs or {})
+    if window is not None:
+        params["window"] = window
+    if isinstance(rule, SelectionRule):
+        if params:
+            raise LineageError("pass the rule's parameters either in the rule instance or as window=/rule_kwargs=, not both.")
+        return rule
+    return make_rule(rule, **params)
+
+
+class ActiveO2O:
+    """Select and fine-tune the best of several SB3 models within a budget of environment transitions.
+
+    :param models: the candidates, a list or a dict name -> model (names appear in logs and files);
+        SB3 off-policy models, fine-tuned in place
+    :param env: the training env: an env id, an ``EnvSpec`` or a zero-argument factory (each lineage
+        builds its own copy); ``None``: the env of the models' offline data
+    :param eval_env: the evaluation env, same forms; ``None``: the training env with its reset seed
+        fixed to ``fixed_reset_seed`` (the paper's downstream task: a deterministic policy's value is exact)
+    :param rule: selection rule name (``active``, ``ucb``, ``fta``, ``fts``, ``best``, ``random``) or instance
+    :param window: the forecast window ``w`` of ``active``/``ucb`` (``None``: the rule's default, 3)
+    :param train_steps: fine-tuning transitions per iteration
+    :param eval_steps: evaluation transitions per iteration (a policy's value: the mean return of the
+        episodes completed within them)
+    :param eval_episodes: evaluate on this many whole episodes instead (the budget plans for
+        ``eval_episodes × the eval env's time limit`` per evaluation, and charges what is taken)
+    :param deterministic: deterministic actions during evaluation
+    :param fixed_reset_seed: reset seed of the default eval env (``None``: stochastic starts)
+    :param run_dir: where the run is persisted and resumed from (default: a new temp dir)
+    :param tensorboard_log: TensorBoard root for per-lineage scalars and each model's SB3 logs
+    :param seed: seed of everything the run draws (lineage streams, the rule's RNG, v_R)
+    :param pseudo_value: ``v_R`` (SPEC §2); ``None``: measured on the eval env with a uniformly random policy
+    :param pseudo_value_episodes: episodes of that measurement
+    :param keep_policies: keep every policy of every lineage on disk (``run_dir/policies``)
+    :param journal_every: the in-flight journal is rewritten every this many transitions (resume
+        charges at most this many more lost transitions than were taken)
+    :param callbacks: ``SelectionCallback`` s (run level) and SB3 ``BaseCallback`` s (passed to every ``learn``)
+    :param rule_kwargs: further rule parameters (e.g. ``{"c": 2.0}`` for ``ucb``)
+    :param charge_lost: when resuming an interrupted run, charge the interrupted iteration's
+        transitions to the budget (they were real interactions); ``False`` reproduces the
+        uninterrupted run exactly (simulation only)
+    :param log_interval: SB3 log interval (episodes) of each ``model.learn``
+    :param verbose: 1: one line per iteration
+    """
+
+    def __init__(
+        self,
+        models: Sequence[BaseAlgorithm] | Mapping[str, BaseAlgorithm],
+        env: EnvLike | None = None,
+        eval_env: EnvLike | None = None,
+        rule: str | SelectionRule = "active",
+        window: int | None = None,
+        train_steps: int = 4000,
+        eval_steps: int = 1000,
+        eval_episodes: int | None = None,
+        deterministic: bool = True,
+        fixed_reset_seed: int | None = 0,
+        run_dir: str | os.PathLike | None = None,
+        tensorboard_log: str | os.PathLike | None = None,
+        seed: int = 0,
+        pseudo_value: float | None = None,
+        pseudo_value_episodes: int = 10,
+        keep_policies: bool = False,
+        journal_every: int = 100,
+        callbacks: Sequence[SelectionCallback | BaseCallback] = (),
+        rule_kwargs: Mapping[str, Any] | None = None,
+        charge_lost: bool = True,
+        log_interval: int = 4,
+        verbose: int = 0,
+    ) -> None:
+        names, items = lineage_names(models)
+        if isinstance(train_steps, bool) or int(train_steps) != train_steps or train_steps < 1:
+            raise LineageError(f"train_steps must be an integer >= 1, got {train_steps!r}.")
+        train_steps = int(train_steps)
+        selection_rule = _build_rule(rule, window, rule_kwargs)
+        env_factory, eval_factory = resolve_env_factories(env, eval_env, fixed_reset_seed, items)
+        protocol = EvaluationProtocol(eval_steps, eval_episodes, deterministic)
+        env_id = self._check_inputs(names, items, train_steps, env_factory, eval_factory, protocol)
+        offline = [getattr(m, "offline_data", None) for m in items]
+        config = {
+            "format": RUN_FORMAT,
+            "version": RUN_VERSION,
+            "names": names,
+            "classes": [class_path(m) for m in items],
+            "fingerprints": [policy_fingerprint(m) for m in items],
+            "rule": {"name": selection_rule.name, "params": selection_rule.get_params()},
+            "train_steps": train_steps,
+            "eval_steps": int(eval_steps),
+            "eval_episodes": eval_episodes,
+            "deterministic": bool(deterministic),
+            "seed": int(seed),
+            "pseudo_value": None if pseudo_value is None else float(pseudo_value),
+            "pseudo_value_episodes": int(pseudo_value_episodes),
+            "fixed_reset_seed": fixed_reset_seed,
+            "env_id": env_id,
+            "offline_datasets": [None if d is None else str(getattr(d, "dataset_id", "<in-memory>")) for d in offline],
+            "keep_policies": bool(keep_policies),
+            "journal_every": int(journal_every),
+            "tensorboard_log": None if tensorboard_log is None else os.fspath(tensorboard_log),
+            "log_interval": int(log_interval),
+        }
+        if run_dir is None:
+            run_dir = tempfile.mkdtemp(prefix="sb3-active-run-")
+        run_dir = Path(run_dir)
+        saved_config = self._read_config(run_dir)
+        if saved_config is not None:
+            diffs = config_differences(saved_config, config)
+            if diffs:
+                raise RunDirError(
+                    f"run_dir '{run_dir}' holds another run: " + "; ".join(diffs) + ". Fix: use a new run_dir, "
+                    "or ActiveO2O.load(run_dir) to resume that run."
+                )
+            config["budget"] = saved_config.get("budget")
+        resuming = (run_dir / "state.json").exists()
+        if resuming:
+            state = json.loads((run_dir / "state.json").read_text())
+            lineages = restore_lineages(run_dir, state["lineages"], config["classes"], env_factory, eval_factory,
+                                        protocol, int(seed), offline, int(log_interval))
+        else:
+            lineages = [
+                Lineage(m, i, names[i], env_factory, eval_factory, protocol, int(seed), offline_data=offline[i],
+                        log_interval=int(log_interval))
+                for i, m in enumerate(items)
+            ]
+            self._save_factories(run_dir, env_factory, eval_factory)
+        self._setup(run_dir, config, lineages, selection_rule, pseudo_value, callbacks, tensorboard_log, verbose)
+        if resuming:
+            self.manager.resume_from_disk(charge_lost=charge_lost)
+
+    # ------------------------------------------------------------------------------------- building
+    @staticmethod
+    def _check_inputs(
+        names: list[str], items: list[Any], train_steps: int, env_factory: EnvFactory, eval_factory: EnvFactory,
+        protocol: EvaluationProtocol,
+    ) -> str | None:
+        probe = _make_checked(env_factory, "env")
+        eval_probe = _make_checked(eval_factory, "eval_env")
+        try:
+            for name, model in zip(names, items):
+                check_model(model, name, train_steps, probe)
+                check_model(model, name, train_steps, eval_probe)
+            protocol.cost_bound(eval_probe)
+            return None if probe.spec is None else probe.spec.id
+        finally:
+            probe.close()
+            eval_probe.close()
+
+    @staticmethod
+    def _read_config(run_dir: Path) -> dict[str, Any] | None:
+        path = run_dir / "config.json"
+        if not path.exists():
+            return None
+        config = json.loads(path.read_text())
+        if config.get("format") != RUN_FORMAT:
+            raise RunDirError(f"'{path}' is not an sb3-active run config (format {config.get('format')!r}).")
+        if config.get("version") != RUN_VERSION:
+            raise RunDirError(
+                f"'{path}' was written by run format version {config.get('version')}; this library reads "
+                f"version {RUN_VERSION}. Fix: start a new run_dir."
+            )
+        return config
+
+    @staticmethod
+    def _save_factories(run_dir: Path, env_factory: EnvFactory, eval_factory: EnvFactory) -> None:
+        import cloudpickle
+
+        run_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            payload = cloudpickle.dumps((env_factory, eval_factory))
+        except Exception as exc:  # noqa: BLE001 - any pickling failure means: pass env= to load()
+            warnings.warn(
+                f"the env factories cannot be pickled ({exc}); ActiveO2O.load({str(run_dir)!r}) will need env= "
+                "and eval_env=.",
+                stacklevel=3,
+            )
+            return
+        tmp = run_dir / f".env_factories.pkl.tmp-{os.getpid()}"
+        tmp.write_bytes(payload)
+        os.replace(tmp, run_dir / "env_factories.pkl")
+
+    def _setup(
+        self,
+        run_dir: Path,
+        config: dict[str, Any],
+        lineages: list[Lineage],
+        rule: SelectionRule,
+        pseudo_value: float | None,
+        callbacks: Sequence[SelectionCallback | BaseCallback],
+        tensorboard_log: str | os.PathLike | None,
+        verbose: int,
+    ) -> None:
+        callbacks = list(callbacks)
+        if tensorboard_log is not None:
+            callbacks.append(LineageTensorBoardCallback(tensorboard_log))
+        manager_config = {k: v for k, v in config.items() if k != "budget"}
+        self.run_dir = run_dir
+        self.config = config
+        self.manager = ActiveSelectionManager(
+            lineages,
+            rule,
+            config["train_steps"],
+            run_dir,
+            manager_config,
+            seed=config["seed"],
+            pseudo_value=pseudo_value,
+            pseudo_value_episodes=config["pseudo_value_episodes"],
+            keep_policies=config["keep_policies"],
+            journal_every=config["journal_every"],
+            callbacks=callbacks,
+            verbose=verbose,
+        )
+
+    @classmethod
+    def load(
+        cls,
+        run_dir: str | os.PathLike,
+        env: EnvLike | None = None,
+        eval_env: EnvLike | None = None,
+        offline_data: Any = None,
+        charge_lost: bool = True,
+        tensorboard_log: str | os.PathLike | None = None,
+        callbacks: Sequence[SelectionCallback | BaseCallback] = (),
+        keep_policies: bool | None = None,
+        verbose: int = 0,
+    ) -> ActiveO2O:
+        """Reopen a run directory to resume (or inspect) its run.
+
+        :param env: / ``eval_env``: needed only if the run's env factories could not be pickled
+        :param offline_data: the models' ``OfflineData`` (one object, a list, or a dict name -> data);
+            default: ``load_dataset(<dataset id>)`` for lineages whose data came from a dataset id
+        :param charge_lost: see ``ActiveO2O``
+        :param tensorboard_log: default: the run's own
+        """
+        run_dir = Path(run_dir)
+        config = cls._read_config(run_dir)
+        if config is None or not (run_dir / "state.json").exists():
+            raise RunDirError(
+                f"'{run_dir}' holds no started sb3-active run (no config.json/state.json). Fix: check the path, or "
+                "start the run with ActiveO2O(models, ..., run_dir=...).learn(budget)."
+            )
+        state = json.loads((run_dir / "state.json").read_text())
+        names = config["names"]
+        if env is None:
+            pickled = run_dir / "env_factories.pkl"
+            if not pickled.exists():
+                raise RunDirError(
+                    f"'{run_dir}' has no pickled env factories. Fix: ActiveO2O.load(run_dir, env=..., eval_env=...)."
+                )
+            import cloudpickle
+
+            env_factory, eval_factory = cloudpickle.loads(pickled.read_bytes())
+            if eval_env is not None:
+                eval_factory = resolve_env_factories(env_factory, eval_env, None)[1]
+        else:
+            env_factory, eval_factory = resolve_env_factories(env, eval_env, config["fixed_reset_seed"])
+        data = cls._offline_data_for(names, config["offline_datasets"], offline_data)
+        protocol = EvaluationProtocol(config["eval_steps"], config["eval_episodes"], config["deterministic"])
+        rule = make_rule(config["rule"]["name"], **config["rule"]["params"])
+        if keep_policies is not None:
+            config["keep_policies"] = bool(keep_policies)
+        lineages = restore_lineages(run_dir, state["lineages"], config["classes"], env_factory, eval_factory, protocol,
+                                    config["seed"], data, config["log_interval"])
+        self = cls.__new__(cls)
+        tb = tensorboard_log if tensorboard_log is not None else config.get("tensorboard_log")
+        self._setup(run_dir, config, lineages, rule, config["pseudo_value"], callbacks, tb, verbose)
+        self.manager.resume_from_disk(charge_lost=charge_lost)
+        return self
+
+    @staticmethod
+    def _offline_data_for(names: list[str], dataset_ids: list[str | None], offline_data: Any) -> list[Any]:
+        out: list[Any] = []
+        for i, (name, dataset_id) in enumerate(zip(names, dataset_ids)):
+            if dataset_id is None:
+                out.append(None)
+                continue
+            if isinstance(offline_data, Mapping):
+                data = offline_data.get(name)
+            elif isinstance(offline_data, Sequence) and not isinstance(offline_data, str):
+                data = offline_data[i]
+            else:
+                data = offline_data
+            if data is None:
+                if dataset_id == "<in-memory>":
+                    raise RunDirError(
+                        f"lineage '{name}' was fine-tuned with in-memory offline data, which a run dir never stores. "
+                        "Fix: ActiveO2O.load(run_dir, offline_data=<the same OfflineData>)."
+                    )
+                from sb3_active.data import load_dataset
+
+                data = load_dataset(dataset_id)
+            out.append(data)
+        return out
+
+    # ------------------------------------------------------------------------------------- running
+    def learn(self, budget: int, progress_bar: bool = False) -> BaseAlgorithm:
+        """Spend ``budget`` environment transitions (or resume spending them); return the selected policy.
+
+        :param budget: total transitions ``M`` (training + evaluation); the run plans
+            ``N = budget // (train_steps + eval_steps)`` iterations. Bad budgets are refused
+            before anything is spent.
+        :param progress_bar: a tqdm bar over the budget
+        :return: a fresh model holding the policy the rule returns (the best estimate, for most rules)
+        """
+        self.manager.run(budget, progress_bar=progress_bar)
+        return self.manager.load_policy(*self.manager.returned())
+
+    # ------------------------------------------------------------------------------------- results
+    @property
+    def history(self) -> list[dict[str, Any]]:
+        """One record per iteration: ``lineage``, ``name``, ``iteration``, ``value``,
+        ``transitions_spent``, ``forecast``, ``scale``, ``chosen_by``, the best so far, timings."""
+        return self.manager.history
+
+    @property
+    def best(self) -> dict[str, Any] | None:
+        """The policy the rule returns: ``value`` (its estimate; ``None`` if never evaluated),
+        ``lineage``, ``name``, ``iteration``, ``path`` of its saved file; ``None`` before ``learn``."""
+        if self.manager.state is None:
+            return None
+        lineage, iteration = self.manager.returned()
+        return {
+            "value": self.manager.value_of(lineage, iteration),
+            "lineage": lineage,
+            "name": self.manager.names[lineage],
+            "iteration": iteration,
+            "path": str(self.manager.policy_file(lineage, iteration)),
+        }
+
+    @property
+    def ledger(self) -> Any:
+        """The run's ``BudgetLedger`` (``None`` before ``learn``)."""
+        return self.manager.ledger
+
+    @property
+    def lineages(self) -> list[Lineage]:
+        return self.manager.lineages
+
+    @property
+    def models(self) -> dict[str, BaseAlgorithm]:
+        """Every lineage's current (newest) model, by name."""
+        return {lineage.name: lineage.model for lineage in self.manager.lineages}
+
+    def close(self) -> None:
+        self.manager.close()

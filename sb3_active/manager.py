@@ -1,0 +1,586 @@
+"""``ActiveSelectionManager``: the online loop behind ``ActiveO2O``.
+
+The loop is the selection core's own (``sb3_active.strategies``)::
+
+    while state.iterations_spent < state.n_iterations and (i := rule.select(state)) is not None:
+        value = lineage[i].fine_tune + evaluate      # or evaluate π⁰ only, for rules that do not fine-tune
+        state.record(i, value, fine_tuned=rule.fine_tunes)
+
+so a live run makes exactly the choices ``sb3_active.bank.replay`` makes on a curve bank of
+the same lineages. Around it the manager keeps one :class:`~sb3_active.callbacks.BudgetLedger`
+(every transition charged once: training, evaluation, lost to an interruption), saves the best
+policy the moment it is found, and persists the run after every iteration.
+
+Run directory (every file written atomically: temp file, fsync, ``os.replace``)::
+
+    config.json                 what the run is: lineage names, classes, policy fingerprints, rule,
+                                step counts, evaluation protocol, seed, env id, budget
+    env_factories.pkl           the env factories (cloudpickle), so ``ActiveO2O.load(run_dir)`` needs no env
+    state.json                  the commit point: selection state, ledger, history, best, per-lineage manifests
+    history.json                the history alone (a copy of state.json's, for readers)
+    inflight.json               the iteration in progress (lineage, transitions spent so far); absent between iterations
+    lineages/<lineage>/         model_it<t>.zip (weights, optimizers, counters), rng_it<t>.json (RNG streams),
+                                buffer_it<k>.npz for k = 0..t (rows of its online replay buffer each iteration added)
+    best/<lineage>_it<t>.zip    the best policy so far
+    policies/<lineage>/it<t>.zip  every policy, with keep_policies=True
+
+A lineage's new files are written before ``state.json`` names them; a run killed at any instant
+resumes from the last ``state.json``: finished iterations are never repeated, and the interrupted
+one's transitions — read from ``inflight.json``, rounded up to the next journal mark — are charged
+to the ledger as ``lost`` (or, with ``charge_lost=False``, only reported, which reproduces the
+uninterrupted run exactly).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_active.callbacks.budget import BudgetLedger
+from sb3_active.callbacks.tensorboard import SelectionCallback
+from sb3_active.lineage import (
+    EnvFactory,
+    EvaluationProtocol,
+    Lineage,
+    LineageError,
+    atomic_write_json,
+    import_class,
+    measure_pseudo_value,
+)
+from sb3_active.strategies import SelectionRule, SelectionState, check_budget
+
+__all__ = ["RUN_FORMAT", "RUN_VERSION", "ActiveSelectionManager", "RunDirError"]
+
+RUN_FORMAT = "sb3-active/run"
+RUN_VERSION = 1
+
+#: config keys that must match for a run dir to be resumed
+IDENTITY_KEYS = (
+    "names",
+    "classes",
+    "fingerprints",
+    "rule",
+    "train_steps",
+    "eval_steps",
+    "eval_episodes",
+    "deterministic",
+    "seed",
+    "pseudo_value",
+    "pseudo_value_episodes",
+    "fixed_reset_seed",
+    "env_id",
+)
+
+
+class RunDirError(ValueError):
+    """A run directory cannot be used as asked (another run's, corrupt, or a different budget)."""
+
+
+def _finite_or_none(x: Any) -> float | None:
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _json_info(info: Mapping[str, Any]) -> dict[str, Any]:
+    """``rule.last_info`` with numpy scalars converted and non-finite numbers as ``None``."""
+
+    def conv(v: Any) -> Any:
+        if isinstance(v, (list, tuple, np.ndarray)):
+            return [conv(x) for x in v]
+        if isinstance(v, (bool, np.bool_)):
+            return bool(v)
+        if isinstance(v, (int, np.integer)):
+            return int(v)
+        if isinstance(v, (float, np.floating)):
+            return _finite_or_none(v)
+        if isinstance(v, dict):
+            return {str(k): conv(x) for k, x in v.items()}
+        return v
+
+    return {str(k): conv(v) for k, v in info.items()}
+
+
+def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
+    """Human-readable list of the identity keys on which two run configs differ."""
+    diffs = []
+    for key in IDENTITY_KEYS:
+        if saved.get(key) != current.get(key):
+            a, b = json.dumps(saved.get(key)), json.dumps(current.get(key))
+            if key == "fingerprints":
+                a, b = "<weights of the run's pretrained models>", "<weights of the models given now>"
+            diffs.append(f"{key}: run dir has {a[:200]}, given {b[:200]}")
+    return diffs
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    """Place ``src``'s content at ``dst`` atomically (hard link if possible, else copy)."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        tmp.unlink()
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+class ActiveSelectionManager:
+    """Runs the online stage on a set of lineages with one selection rule and one budget.
+
+    Usually built by ``ActiveO2O``; build it directly to supply your own :class:`Lineage` objects.
+
+    :param lineages: the K lineages, index order = the rule's lineage indices
+    :param rule: the selection rule
+    :param train_steps: fine-tuning transitions per iteration
+    :param run_dir: where the run is persisted (see the module docstring)
+    :param config: the run's identity (``config.json``), see ``ActiveO2O``
+    :param seed: seed of the selection state's RNG
+    :param pseudo_value: ``v_R``; ``None``: measured on lineage 0's eval env with a uniformly random policy
+    :param pseudo_value_episodes: episodes of that measurement
+    :param keep_policies: keep every policy of every lineage on disk (``policies/``)
+    :param journal_every: ``inflight.json`` is rewritten every this many transitions of an iteration
+    :param callbacks: run-level :class:`SelectionCallback` s and SB3 ``BaseCallback`` s (the latter are
+        passed to every ``model.learn``)
+    """
+
+    def __init__(
+        self,
+        lineages: Sequence[Lineage],
+        rule: SelectionRule,
+        train_steps: int,
+        run_dir: str | os.PathLike,
+        config: Mapping[str, Any],
+        seed: int = 0,
+        pseudo_value: float | None = None,
+        pseudo_value_episodes: int = 10,
+        keep_policies: bool = False,
+        journal_every: int = 100,
+        callbacks: Sequence[SelectionCallback | BaseCallback] = (),
+        verbose: int = 0,
+    ) -> None:
+        self.lineages = list(lineages)
+        self.rule = rule
+        self.train_steps = int(train_steps)
+        self.run_dir = Path(run_dir)
+        self.config = dict(config)
+        self.seed = int(seed)
+        self.pseudo_value = pseudo_value
+        self.pseudo_value_episodes = int(pseudo_value_episodes)
+        self.keep_policies = keep_policies
+        self.journal_every = max(1, int(journal_every))
+        self.selection_callbacks = [c for c in callbacks if isinstance(c, SelectionCallback)]
+        self.sb3_callbacks = [c for c in callbacks if isinstance(c, BaseCallback)]
+        others = [c for c in callbacks if not isinstance(c, (SelectionCallback, BaseCallback))]
+        if others:
+            raise LineageError(
+                f"callbacks must be SelectionCallback or SB3 BaseCallback instances, got {type(others[0]).__name__}."
+            )
+        self.verbose = verbose
+        self.state: SelectionState | None = None
+        self.ledger: BudgetLedger | None = None
+        self.history: list[dict[str, Any]] = []
+        self.best_record: dict[str, Any] | None = None
+        self.manifests: list[dict[str, Any] | None] = [None] * len(self.lineages)
+        self.interruptions: list[dict[str, Any]] = []
+        self.commits = 0
+        self.complete = False
+        self._journal: dict[str, Any] | None = None
+        self._journal_time = 0.0
+
+    # ----------------------------------------------------------------------------------- properties
+    @property
+    def names(self) -> list[str]:
+        return [lineage.name for lineage in self.lineages]
+
+    @property
+    def eval_cost(self) -> int:
+        """Most transitions one evaluation can take."""
+        return self.lineages[0].protocol.cost_bound(self.lineages[0].eval_env)
+
+    @property
+    def iteration_cost(self) -> int:
+        return self.train_steps + self.eval_cost
+
+    @property
+    def budget(self) -> int | None:
+        return None if self.ledger is None else self.ledger.budget
+
+    # ------------------------------------------------------------------------------------ planning
+    def plan(self, budget: int) -> int:
+        """Check ``budget`` for the rule and the lineages before anything is spent; return N."""
+        try:
+            n_iterations = check_budget(self.rule, len(self.lineages), budget, self.train_steps, self.eval_cost)
+        except ValueError as exc:
+            raise LineageError(str(exc)) from None
+        if self.ledger is not None and budget != self.ledger.budget:
+            raise RunDirError(
+                f"the run in '{self.run_dir}' was started with a budget of {self.ledger.budget} transitions; "
+                f"learn(budget={budget}) cannot change it (the horizon of every forecast depends on it). "
+                f"Fix: call learn(budget={self.ledger.budget}) to resume, or start a new run_dir."
+            )
+        return n_iterations
+
+    # ------------------------------------------------------------------------------------- the loop
+    def run(self, budget: int, progress_bar: bool = False) -> None:
+        """Spend ``budget`` (or resume spending it): the loop of the module docstring."""
+        n_iterations = self.plan(budget)
+        if self.state is None:
+            self._start(budget, n_iterations)
+        assert self.state is not None and self.ledger is not None
+        for callback in self.selection_callbacks:
+            callback.on_run_start(self)
+        bar = self._progress_bar() if progress_bar else None
+        try:
+            state, rule, ledger = self.state, self.rule, self.ledger
+            while not self.complete and state.iterations_spent < state.n_iterations:
+                t0 = time.perf_counter()
+                i = rule.select(state)
+                if i is None:
+                    break
+                cost = self.iteration_cost if rule.fine_tunes else self.eval_cost
+                if not ledger.can_afford(cost):  # only after transitions were lost to an interruption
+                    break
+                info = _json_info(rule.last_info)
+                t_select = time.perf_counter() - t0
+                self._iteration(int(i), info, cost, t_select)
+            self.complete = True
+            t0 = time.perf_counter()
+            self._commit()
+            if self.history:
+                self.history[-1]["timing"]["persist_s"] += time.perf_counter() - t0
+        finally:
+            if bar is not None:
+                bar.close()
+                self.ledger.listeners.remove(bar.listener)
+            for callback in self.selection_callbacks:
+                callback.on_run_end(self)
+
+    def _iteration(self, i: int, info: dict[str, Any], cost: int, t_select: float) -> None:
+        state, ledger, rule = self.state, self.ledger, self.rule
+        assert state is not None and ledger is not None
+        lineage = self.lineages[i]
+        fine_tunes = rule.fine_tunes
+        iteration = lineage.iteration + 1 if fine_tunes else 0
+        spent_before = ledger.spent
+        self._journal_open(i, iteration, cost)
+        t0 = time.perf_counter()
+        try:
+            train = lineage.fine_tune(self.train_steps, ledger, self.sb3_callbacks) if fine_tunes else 0
+            t1 = time.perf_counter()
+            evaluation = lineage.evaluate(ledger, iteration=iteration)
+            t2 = time.perf_counter()
+        finally:
+            journal_time, self._journal_time = self._journal_time, 0.0
+        state.record(i, evaluation.value, fine_tuned=fine_tunes)
+        best = state.best
+        assert best is not None
+        means, scales = info.get("forecast_mean"), info.get("forecast_scale")
+        record = {
+            "step": len(self.history),
+            "lineage": i,
+            "name": lineage.name,
+            "iteration": iteration,
+            "fine_tuned": fine_tunes,
+            "value": float(evaluation.value),
+            "train_transitions": int(train),
+            "eval_transitions": int(evaluation.transitions),
+            "transitions_spent": int(ledger.spent),
+            "forecast": None if not means else means[i],
+            "scale": None if not scales else scales[i],
+            "chosen_by": info.get("chosen_by"),
+            "horizon": info.get("horizon"),
+            "v_star": info.get("v_star"),
+            "forecast_mean": means,
+            "forecast_scale": scales,
+            "eval_episodes": len(evaluation.returns),
+            "eval_partial": evaluation.partial,
+            "best_value": float(best[0]),
+            "best_lineage": int(best[1]),
+            "best_iteration": int(best[2]),
+        }
+        assert ledger.spent - spent_before == train + evaluation.transitions
+        t3 = time.perf_counter()
+        if fine_tunes:
+            self.manifests[i] = lineage.save(self._lineage_dir(i))
+        if (best[1], best[2]) == (i, iteration):  # found just now: save it before the commit names it
+            self._snapshot_best(i, iteration, float(best[0]))
+        if self.keep_policies and fine_tunes:
+            _link_or_copy(self._model_file(i, iteration), self.run_dir / "policies" / lineage.dirname / f"it{iteration}.zip")
+        record["timing"] = {"select_s": t_select, "train_s": t1 - t0 - journal_time, "eval_s": t2 - t1,
+                            "journal_s": journal_time, "persist_s": 0.0, "log_s": 0.0}
+        self.history.append(record)
+        self._commit()
+        self._journal_close()
+        t4 = time.perf_counter()
+        record["timing"]["persist_s"] = t4 - t3
+        for callback in self.selection_callbacks:
+            callback.on_iteration_end(self, record)
+        record["timing"]["log_s"] = time.perf_counter() - t4
+        if self.verbose:
+            print(f"[sb3-active] {record['step']:4d} lineage {lineage.name} it {iteration} value {record['value']:.2f} "
+                  f"spent {ledger.spent}/{ledger.budget} best {best[0]:.2f} ({self.names[best[1]]} it {best[2]})")
+
+    # ------------------------------------------------------------------------------- start / resume
+    def _start(self, budget: int, n_iterations: int) -> None:
+        """First ``learn``: write the config, measure v_R, save every lineage's π⁰, commit."""
+        config = dict(self.config, budget=int(budget))
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(self.run_dir / "config.json", config)
+        self.config = config
+        if self.pseudo_value is None:
+            self.pseudo_value = measure_pseudo_value(
+                self.lineages[0].eval_env_factory, self.pseudo_value_episodes, self.seed
+            )
+        self.state = SelectionState(len(self.lineages), n_iterations, float(self.pseudo_value), seed=self.seed)
+        self.ledger = BudgetLedger(budget, len(self.lineages), self.names)
+        for i, lineage in enumerate(self.lineages):
+            self.manifests[i] = lineage.save(self._lineage_dir(i))
+        self._commit()
+
+    def resume_from_disk(self, charge_lost: bool = True) -> None:
+        """Load ``state.json`` (lineages are already rebuilt from its manifests); handle an interrupted iteration."""
+        saved = json.loads((self.run_dir / "state.json").read_text())
+        self._load_state(saved)
+        journal_file = self.run_dir / "inflight.json"
+        if journal_file.exists():
+            journal = json.loads(journal_file.read_text())
+            if journal.get("base_commit") == self.commits:  # not yet accounted for
+                assert self.ledger is not None and self.state is not None
+                lost = min(int(journal["planned"]), int(journal["spent"]) + self.journal_every)
+                lost = min(lost, self.ledger.remaining)
+                entry = {
+                    "lineage": int(journal["lineage"]),
+                    "name": journal["name"],
+                    "iteration": int(journal["iteration"]),
+                    "spent_logged": int(journal["spent"]),
+                    "lost": lost,
+                    "charged": bool(charge_lost),
+                    "after_step": len(self.history),
+                }
+                if charge_lost:
+                    self.ledger.charge(entry["lineage"], "lost", lost)
+                    if self.rule.fine_tunes:
+                        affordable = self.state.iterations_spent + self.ledger.remaining // self.iteration_cost
+                        self.state.n_iterations = min(self.state.n_iterations, affordable)
+                self.interruptions.append(entry)
+                self._commit()
+            journal_file.unlink()
+
+    def _state_dict(self) -> dict[str, Any]:
+        assert self.state is not None and self.ledger is not None
+        return {
+            "format": RUN_FORMAT,
+            "version": RUN_VERSION,
+            "commits": self.commits,
+            "complete": self.complete,
+            "pseudo_value": self.pseudo_value,
+            "selection": self.state.to_dict(),
+            "ledger": self.ledger.to_dict(),
+            "history": self.history,
+            "best": self.best_record,
+            "lineages": self.manifests,
+            "interruptions": self.interruptions,
+        }
+
+    def _load_state(self, saved: Mapping[str, Any]) -> None:
+        if saved.get("format") != RUN_FORMAT or saved.get("version") != RUN_VERSION:
+            raise RunDirError(
+                f"'{self.run_dir / 'state.json'}' is not a {RUN_FORMAT} v{RUN_VERSION} state file "
+                f"(format {saved.get('format')!r}, version {saved.get('version')!r})."
+            )
+        self.commits = int(saved["commits"])
+        self.complete = bool(saved["complete"])
+        self.pseudo_value = float(saved["pseudo_value"])
+        self.state = SelectionState.from_dict(saved["selection"])
+        self.ledger = BudgetLedger.from_dict(saved["ledger"])
+        self.history = list(saved["history"])
+        self.best_record = saved["best"]
+        self.manifests = list(saved["lineages"])
+        self.interruptions = list(saved["interruptions"])
+
+    # ---------------------------------------------------------------------------------- persistence
+    def _lineage_dir(self, i: int) -> Path:
+        return self.run_dir / "lineages" / self.lineages[i].dirname
+
+    def _model_file(self, i: int, iteration: int) -> Path:
+        return self._lineage_dir(i) / f"model_it{iteration}.zip"
+
+    def _commit(self) -> None:
+        """Make everything written so far the run's state (``state.json``), then drop stale files."""
+        self.commits += 1
+        state = self._state_dict()
+        atomic_write_json(self.run_dir / "state.json", state)
+        atomic_write_json(self.run_dir / "history.json", self.history)
+        self._drop_stale_files()
+
+    def _drop_stale_files(self) -> None:
+        keep_best = None if self.best_record is None else self.best_record["file"]
+        best_dir = self.run_dir / "best"
+        if best_dir.exists():
+            for path in best_dir.iterdir():
+                if path.name != keep_best and not path.name.startswith("."):
+                    path.unlink()
+        for i, manifest in enumerate(self.manifests):
+            if manifest is None:
+                continue
+            folder = self._lineage_dir(i)
+            t = int(manifest["iteration"])
+            for path in folder.glob("*_it*.*"):
+                stem, _, rest = path.name.partition("_it")
+                k = int(rest.split(".")[0]) if rest.split(".")[0].isdigit() else -1
+                stale = (
+                    (stem == "model" and k not in (0, t))  # π⁰ stays: it is what 'random' returns
+                    or (stem == "rng" and k != t)
+                    or (stem == "buffer" and k > t)  # rows of an iteration that was never committed
+                )
+                if stale:
+                    path.unlink()
+
+    def _snapshot_best(self, i: int, iteration: int, value: float) -> None:
+        name = f"{self.lineages[i].dirname}_it{iteration}.zip"
+        _link_or_copy(self._model_file(i, iteration), self.run_dir / "best" / name)
+        self.best_record = {
+            "value": value,
+            "lineage": i,
+            "name": self.lineages[i].name,
+            "iteration": iteration,
+            "file": name,
+            "path": str(self.run_dir / "best" / name),
+            "transitions_spent": None if self.ledger is None else self.ledger.spent,
+        }
+
+    def _journal_open(self, i: int, iteration: int, planned: int) -> None:
+        assert self.ledger is not None
+        self._journal = {
+            "base_commit": self.commits,
+            "lineage": i,
+            "name": self.lineages[i].name,
+            "iteration": iteration,
+            "planned": planned,
+            "spent": 0,
+            "journal_every": self.journal_every,
+        }
+        self._write_journal()
+        self.ledger.listeners.append(self._journal_listener)
+
+    def _journal_listener(self, lineage: int, kind: str, n: int) -> None:
+        journal = self._journal
+        if journal is None:
+            return
+        before = journal["spent"]
+        journal["spent"] = before + n
+        if journal["spent"] // self.journal_every != before // self.journal_every:
+            t0 = time.perf_counter()
+            self._write_journal()
+            self._journal_time += time.perf_counter() - t0
+
+    def _write_journal(self) -> None:
+        path = self.run_dir / "inflight.json"
+        tmp = path.with_name(f".inflight.json.tmp-{os.getpid()}")
+        tmp.write_text(json.dumps(self._journal))
+        os.replace(tmp, path)  # no fsync: a killed process's writes survive in the page cache
+
+    def _journal_close(self) -> None:
+        assert self.ledger is not None
+        self.ledger.listeners.remove(self._journal_listener)
+        self._journal = None
+        path = self.run_dir / "inflight.json"
+        if path.exists():
+            path.unlink()
+
+    def _progress_bar(self) -> Any:
+        from tqdm.auto import tqdm
+
+        assert self.ledger is not None
+        bar = tqdm(total=self.ledger.budget, initial=self.ledger.spent, unit="transition", desc="sb3-active",
+                   dynamic_ncols=True)
+        pending = [0]
+
+        def listener(lineage: int, kind: str, n: int) -> None:
+            pending[0] += n
+            if pending[0] >= 100 or self.ledger.remaining == 0:
+                bar.update(pending[0])
+                pending[0] = 0
+                bar.set_postfix_str(f"lineage {self.names[lineage]}", refresh=False)
+
+        bar.listener = listener
+        self.ledger.listeners.append(listener)
+        return bar
+
+    # ------------------------------------------------------------------------------------ results
+    def returned(self) -> tuple[int, int]:
+        """``(lineage, iteration)`` of the policy the rule returns."""
+        assert self.state is not None
+        return self.rule.returned(self.state)
+
+    def policy_file(self, lineage: int, iteration: int) -> Path:
+        """The file holding policy π^iteration of ``lineage``, or a clear error if it was not kept."""
+        if self.best_record is not None and (self.best_record["lineage"], self.best_record["iteration"]) == (
+            lineage, iteration
+        ):
+            return self.run_dir / "best" / self.best_record["file"]
+        manifest = self.manifests[lineage]
+        if iteration == 0 or (manifest is not None and int(manifest["iteration"]) == iteration):
+            return self._model_file(lineage, iteration)
+        kept = self.run_dir / "policies" / self.lineages[lineage].dirname / f"it{iteration}.zip"
+        if kept.exists():
+            return kept
+        raise RunDirError(
+            f"policy {iteration} of lineage '{self.names[lineage]}' was not kept on disk. "
+            "Fix: run with keep_policies=True to keep every policy."
+        )
+
+    def value_of(self, lineage: int, iteration: int) -> float | None:
+        """The value estimate recorded for π^iteration of ``lineage`` (``None``: never evaluated)."""
+        assert self.state is not None
+        if iteration == 0:
+            return self.state.pretrained_values[lineage]
+        return self.state.values[lineage][iteration - 1]
+
+    def load_policy(self, lineage: int, iteration: int) -> BaseAlgorithm:
+        """A fresh model object holding π^iteration of ``lineage`` (offline data re-attached)."""
+        source = self.lineages[lineage]
+        cls = type(source.model)
+        model = cls.load(self.policy_file(lineage, iteration), device=source.model.device)
+        if source.offline_data is not None:
+            model.set_offline_data(source.offline_data)
+        return model
+
+    def close(self) -> None:
+        for lineage in self.lineages:
+            lineage.close()
+
+
+def restore_lineages(
+    run_dir: Path,
+    manifests: Sequence[Mapping[str, Any]],
+    classes: Sequence[str],
+    env_factory: EnvFactory,
+    eval_env_factory: EnvFactory,
+    protocol: EvaluationProtocol,
+    seed: int,
+    offline_data: Sequence[Any],
+    log_interval: int = 4,
+) -> list[Lineage]:
+    """Rebuild every lineage from the manifests of a committed ``state.json``."""
+    lineages = []
+    for i, (manifest, cls_path) in enumerate(zip(manifests, classes)):
+        folder = run_dir / "lineages" / manifest["dirname"]
+        lineages.append(
+            Lineage.restore(folder, manifest, import_class(cls_path), i, env_factory, eval_env_factory, protocol,
+                            seed, offline_data=offline_data[i], log_interval=log_interval)
+        )
+    return lineages
