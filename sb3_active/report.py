@@ -91,7 +91,10 @@ def history_records(raw: Sequence[dict[str, Any]], names: Sequence[str], iterati
         if isinstance(lineage, str):
             lineage = list(names).index(lineage)
         lineage = int(_first(r, "lineage_index", default=lineage))
-        cost = int(_first(r, "cost", "transitions", "iteration_transitions", default=iteration_cost))
+        if "train_transitions" in r or "eval_transitions" in r:  # ActiveO2O's history records
+            cost = int(r.get("train_transitions") or 0) + int(r.get("eval_transitions") or 0)
+        else:
+            cost = int(_first(r, "cost", default=iteration_cost))
         spent = _first(r, "transitions_spent", "total_transitions", "spent")
         total = int(spent) if spent is not None else total + cost
         out.append(

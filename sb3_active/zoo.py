@@ -668,6 +668,15 @@ def _parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type])
                 raise v.error(
                     f"rule_kwargs.{k}", f"not a parameter of rule '{rule}'", ", ".join(accepted) or "(none)"
                 )
+    try:
+        from sb3_active.strategies import make_rule
+    except ImportError:  # pragma: no cover - the selection core ships with the package
+        pass
+    else:
+        try:
+            make_rule(rule, **rule_kwargs)
+        except (TypeError, ValueError) as exc:
+            raise v.error("rule_kwargs", f"rule '{rule}' refuses {rule_kwargs}: {exc}") from None
     seeds_raw = raw.get("seeds", [0])
     if isinstance(seeds_raw, int) and not isinstance(seeds_raw, bool):
         seeds_raw = [seeds_raw]

@@ -154,6 +154,7 @@ def test_policy_kwargs_evaluator_refuses_code():
         ("train_steps: 200", "train_steps: 20.5", ["'exp.train_steps'", "integer"]),
         ("eval_steps: 200", "eval_steps: 200\n  rule: bandit", ["'exp.rule'", "'bandit'", "active", "fta"]),
         ("eval_steps: 200", "eval_steps: 200\n  rule_kwargs: {c: 2}", ["'exp.rule_kwargs.c'", "window"]),
+        ("eval_steps: 200", "eval_steps: 200\n  rule_kwargs: {window: 1}", ["'exp.rule_kwargs'", "window must be"]),
         ("eval_steps: 200", "eval_steps: 200\n  seeds: [1, 1]", ["'exp.seeds'", "duplicates"]),
         ("n_steps: 500", "steps: 500", ["'exp.dataset.collect.steps'", "n_steps"]),
         ("policy: random", "policy: train, train: {algo: ppo}", ["dataset.collect.train.algo", "'ppo'", "sac"]),
