@@ -247,16 +247,23 @@ def ensure_dataset(
     return data
 
 
-def make_online_env(dataset_id: str, fixed_reset_seed: int | None, eval: bool = True) -> Any:
-    """The downstream task env of a dataset (picklable through ``functools.partial``)."""
-    from sb3_active.data import load_dataset
+def env_factories(data: Any, fixed_reset_seed: int | None) -> tuple[Callable[[], Any], Callable[[], Any]]:
+    """Zero-argument factories of the online training env and of the evaluation env (the downstream task).
 
-    return load_dataset(dataset_id).make_env(eval=eval, fixed_reset_seed=fixed_reset_seed)
+    Built from the dataset's env specs (picklable ``functools.partial``, no dataset inside): the
+    training env starts episodes as the env does, the evaluation env resets with
+    ``fixed_reset_seed`` (``None``: stochastic starts), as ``ActiveO2O``'s own defaults.
+    """
+    from sb3_active.data import make_env
 
-
-def env_factory(config: ExperimentConfig, eval: bool) -> Callable[[], Any]:
-    """Zero-argument factory of the online (training or evaluation) env of an experiment."""
-    return functools.partial(make_online_env, config.dataset.id, config.fixed_reset_seed, eval)
+    if data.env_spec is None:
+        raise ExperimentError(f"Dataset '{data.dataset_id}' records no env spec; it cannot be fine-tuned online.")
+    eval_spec = data.eval_env_spec if data.eval_env_spec is not None else data.env_spec
+    train = functools.partial(make_env, data.env_spec, flatten=data.flatten_observations)
+    evaluation = functools.partial(
+        make_env, eval_spec, flatten=data.flatten_observations, fixed_reset_seed=fixed_reset_seed
+    )
+    return train, evaluation
 
 
 # ---------------------------------------------------------------------------- pretraining
@@ -406,25 +413,22 @@ def load_pretrained(config: ExperimentConfig, paths: RunPaths, data: Any, names:
 
 
 # ---------------------------------------------------------------------------- online stage
-def _selector_kwargs(config: ExperimentConfig, seed: int, paths: RunPaths) -> dict[str, Any]:
-    from sb3_active.strategies import make_rule
-
+def _selector_kwargs(config: ExperimentConfig, seed: int, paths: RunPaths, data: Any) -> dict[str, Any]:
+    train_env, eval_env = env_factories(data, config.fixed_reset_seed)
     return {
-        "env": env_factory(config, eval=False),
-        "eval_env": env_factory(config, eval=True),
-        "rule": make_rule(config.rule, **config.rule_kwargs),
+        "env": train_env,
+        "eval_env": eval_env,
+        "rule": config.rule,
+        "rule_kwargs": config.rule_kwargs,
         "train_steps": config.train_steps,
         "eval_steps": config.eval_steps,
         "eval_episodes": config.eval_episodes,
+        "fixed_reset_seed": config.fixed_reset_seed,
         "run_dir": str(paths.online),
         "tensorboard_log": str(paths.tensorboard / "online"),
         "seed": int(seed),
         "pseudo_value": config.pseudo_value,
     }
-
-
-def _online_finished(paths: RunPaths) -> bool:
-    return paths.online.is_dir() and any(paths.online.iterdir())
 
 
 def select(
@@ -437,12 +441,12 @@ def select(
     """Run (or resume) the online stage with ``ActiveO2O``; returns the selector."""
     from sb3_active.active import ActiveO2O
 
-    if _online_finished(paths):
-        selector = ActiveO2O.load(str(paths.online))
+    if (paths.online / "state.json").is_file():
+        selector = ActiveO2O.load(str(paths.online), offline_data=data)
         _say(f"Resuming the online stage in {paths.online}")
     else:
         models = load_pretrained(config, paths, data)
-        selector = ActiveO2O(models, **_selector_kwargs(config, seed, paths))
+        selector = ActiveO2O(models, **_selector_kwargs(config, seed, paths, data))
     _say(
         f"Online stage: rule '{config.rule}', budget {config.budget} transitions = {config.n_iterations} "
         f"iterations of {config.train_steps} train + {config.eval_steps} eval"
@@ -460,6 +464,7 @@ def record_lineage_job(
     seed: int,
     n_iterations: int,
     out_path: str,
+    tensorboard_log: str | None = None,
 ) -> dict[str, Any]:
     """Job: fine-tune one pretrained candidate alone for ``n_iterations`` and record its values.
 
@@ -478,17 +483,21 @@ def record_lineage_job(
         model.set_offline_data(data)
     else:
         fill_replay_buffer(model.replay_buffer, data)
+    train_env, eval_env = env_factories(data, config["fixed_reset_seed"])
     start = time.perf_counter()
     result = record_lineage(
         model,
-        env=functools.partial(make_online_env, config["dataset"]["id"], config["fixed_reset_seed"], False),
-        eval_env=functools.partial(make_online_env, config["dataset"]["id"], config["fixed_reset_seed"], True),
+        env=train_env,
+        eval_env=eval_env,
         n_iterations=n_iterations,
         train_steps=config["train_steps"],
         eval_steps=config["eval_steps"],
         eval_episodes=config["eval_episodes"],
+        fixed_reset_seed=config["fixed_reset_seed"],
         seed=seed,
-        lineage=index,
+        lineage_index=index,
+        name=candidate.name,
+        tensorboard_log=tensorboard_log,
     )
     record = {
         "name": candidate.name,
@@ -530,7 +539,7 @@ def record_bank(
     :return: path of ``bank.json``
     """
     from sb3_active.bank import CurveBank
-    from sb3_active.data import random_policy_value
+    from sb3_active.lineage import measure_pseudo_value
 
     n = config.n_iterations if n_iterations is None else int(n_iterations)
     load_pretrained(config, paths, data, names=[])  # checks every candidate is pretrained
@@ -556,6 +565,7 @@ def record_bank(
                     "seed": int(seed),
                     "n_iterations": n,
                     "out_path": str(out),
+                    "tensorboard_log": str(paths.tensorboard / "bank"),
                 },
             )
         )
@@ -575,8 +585,8 @@ def record_bank(
             bar.close()
     assert all(r is not None for r in records)
     pseudo_value = config.pseudo_value
-    if pseudo_value is None:
-        pseudo_value = float(random_policy_value(env_factory(config, eval=True)))
+    if pseudo_value is None:  # measured exactly as the live ActiveO2O run measures it
+        pseudo_value = measure_pseudo_value(env_factories(data, config.fixed_reset_seed)[1], 10, int(seed))
     has_true = all("true_values" in r for r in records)  # type: ignore[operator]
     bank = CurveBank(
         values=[r["values"] for r in records],  # type: ignore[index]
@@ -588,7 +598,7 @@ def record_bank(
         pseudo_value=pseudo_value,
         env_id=config.env_id,
         dataset_id=config.dataset.id,
-        seeds=[config.candidate_seed(seed, i) for i in range(len(config.candidates))],
+        seeds=[int(seed)] * len(config.candidates),
         metadata={"experiment": config.name, "config_file": config.path, "seed": int(seed)},
     )
     bank.save(str(paths.bank_file))
