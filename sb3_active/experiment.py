@@ -644,7 +644,11 @@ def run_experiment(
         if "select" in stages:
             selector = select(config, seed, paths, data, progress_bar=progress_bar)
             best = selector.best
-            _say(f"Best policy: {best}")
+            if best:
+                _say(
+                    f"Best policy: {best.get('name')} after {best.get('iteration')} fine-tuning iterations, "
+                    f"value estimate {best.get('value'):.3f}"
+                )
         if "report" in stages:
             report = write_report(paths.root)
             tb = paths.tensorboard

@@ -202,13 +202,13 @@ def plot_lineage_values(run: RunRecord, path: Path) -> Path:
     ]
     if switches:
         ax.scatter(
-            [h.transitions - h.cost for h in switches],
+            [h.transitions for h in switches],
             [h.value for h in switches],
             marker="x",
-            s=40,
+            s=60,
             color="black",
             zorder=5,
-            label="switch (next lineage)",
+            label="switched to this lineage",
         )
         for h in switches:
             ax.axvline(h.transitions - h.cost, color="grey", lw=0.5, ls=":", zorder=0)
@@ -308,7 +308,10 @@ def _rich_table(title: str, rows: list[dict[str, Any]]) -> None:
             table.add_column(k, justify="left" if k in ("candidate", "algo", "rule") else "right")
         for r in rows:
             table.add_row(*(str(v) for v in r.values()))
-    Console(stderr=False).print(table)
+    import sys
+
+    # a wide console when printing to a file or a pipe, so columns are not truncated
+    Console(width=None if sys.stdout.isatty() else 160).print(table)
 
 
 def print_run_table(run: RunRecord) -> None:
@@ -367,7 +370,8 @@ def write_report(run_dir: str | os.PathLike[str], print_table: bool = True) -> P
         "",
         "![lineage values](lineage_values.png)",
         "",
-        "Black crosses mark where the rule switched to another lineage; the star is the returned policy.",
+        ("Black crosses mark the first iteration after the rule switched lineage (dotted lines: where the switch "
+        "happened); the star is the returned policy."),
         "",
         "## Budget per candidate",
         "",
