@@ -494,7 +494,9 @@ def write_bank_report(
     table = [
         {
             "rule": r["rule"],
-            "normalized score": f"{r['score mean']:.1f} ± {r['score std']:.1f}",
+            "normalized score": (
+                f"{r['score mean']:.1f} ± {r['score std']:.1f}" if math.isfinite(r["score mean"]) else "n/a"
+            ),
             "regret": f"{r['regret mean']:.3f}",
             "value": f"{r['value mean']:.3f}",
             "transitions": r["transitions"],
@@ -507,6 +509,11 @@ def write_bank_report(
         (f"- {bank.n_lineages} lineages × {bank.n_iterations} iterations of {bank.train_steps} train + "
         f"{bank.eval_steps} eval; env `{bank.env_id}`, dataset `{bank.dataset_id}`; v_R = {bank.pseudo_value}"),
         f"- oracle value {bank.oracle():.3f}; replay seeds {list(map(int, seeds))}",
+        *(
+            ["- normalized scores are n/a: no policy of the bank beats the random policy (oracle ≤ v_R)"]
+            if bank.oracle() <= bank.pseudo_value
+            else []
+        ),
         "",
         _markdown_table(table),
         "![scores](bank_scores.png)",
