@@ -1,0 +1,213 @@
+"""ActiveO2O end to end on tiny SB3 SAC/TD3 models: live == replay, the ledger, TensorBoard, best policy."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3 import SAC, TD3
+
+from sb3_active import ActiveO2O
+from sb3_active.bank import CurveBank, replay
+from sb3_active.callbacks import SelectionCallback
+from sb3_active.data import random_policy_value
+from sb3_active.lineage import record_curve_bank, record_lineage
+
+TRAIN, EVAL, N, K, SEED = 50, 50, 6, 3, 1
+OBS = np.random.default_rng(0).uniform(-1, 1, size=(8, 3)).astype(np.float32)
+
+
+def pendulum() -> gym.Env:
+    """Pendulum with 50-step episodes: one evaluation of 50 transitions is one whole episode."""
+    return gym.make("Pendulum-v1", max_episode_steps=50)
+
+
+def make_models(k: int = K) -> list:
+    models = []
+    for i in range(k):
+        cls = SAC if i % 2 == 0 else TD3
+        models.append(cls("MlpPolicy", pendulum(), policy_kwargs={"net_arch": [16, 16]}, learning_starts=0,
+                          batch_size=32, buffer_size=2000, seed=10 + i))
+    return models
+
+
+class ActionRecorder(SelectionCallback):
+    """Records every new policy's deterministic actions on fixed observations, as it is created."""
+
+    def __init__(self) -> None:
+        self.actions: dict[tuple[int, int], np.ndarray] = {}
+
+    def on_iteration_end(self, manager, record) -> None:
+        model = manager.lineages[record["lineage"]].model
+        self.actions[(record["lineage"], record["iteration"])] = model.predict(OBS, deterministic=True)[0]
+
+
+@pytest.fixture(scope="module")
+def bank() -> CurveBank:
+    return record_curve_bank(make_models(), pendulum, n_iterations=N, train_steps=TRAIN, eval_steps=EVAL, seed=SEED)
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("live")
+    recorder = ActionRecorder()
+    selector = ActiveO2O(make_models(), env=pendulum, rule="active", window=3, train_steps=TRAIN, eval_steps=EVAL,
+                         run_dir=run_dir / "run", tensorboard_log=run_dir / "tb", seed=SEED, callbacks=[recorder],
+                         log_interval=1)
+    best_model = selector.learn(budget=N * (TRAIN + EVAL), progress_bar=True)
+    return selector, best_model, recorder, run_dir
+
+
+def test_live_equals_replay(bank, live):
+    selector, _, _, _ = live
+    outcome = replay("active", bank, seed=SEED)
+    assert [h["lineage"] for h in selector.history] == outcome.choices
+    assert (selector.best["lineage"], selector.best["iteration"]) == outcome.returned
+    assert selector.best["value"] == outcome.value
+    for h in selector.history:  # every live estimate is the bank's, bit for bit
+        assert h["value"] == bank.values[h["lineage"], h["iteration"]]
+    assert selector.ledger.spent == outcome.transitions_spent
+    # the rule saw the same forecasts: the chosen_by sequence starts with one init per candidate
+    assert [h["chosen_by"] for h in selector.history[:K]] == ["init"] * K
+
+
+def test_pseudo_value_is_measured_on_the_eval_env(bank, live):
+    selector, _, _, _ = live
+    from sb3_active.data import FixedResetSeed
+
+    expected = random_policy_value(lambda: FixedResetSeed(pendulum(), 0), n_episodes=10, seed=SEED)
+    assert selector.manager.state.pseudo_value == pytest.approx(expected)
+    assert bank.pseudo_value == selector.manager.state.pseudo_value
+
+
+def test_ledger_is_exact(live):
+    selector, _, _, _ = live
+    ledger = selector.ledger
+    assert ledger.budget == N * (TRAIN + EVAL) and ledger.spent == ledger.budget and ledger.remaining == 0
+    assert ledger.total("lost") == 0
+    counts = np.bincount([h["lineage"] for h in selector.history], minlength=K)
+    assert ledger.counts["train"] == [TRAIN * c for c in counts]
+    assert ledger.counts["eval"] == [EVAL * c for c in counts]
+    assert sum(h["train_transitions"] + h["eval_transitions"] for h in selector.history) == ledger.spent
+    spent = [h["transitions_spent"] for h in selector.history]
+    assert spent == [(TRAIN + EVAL) * (s + 1) for s in range(N)]
+    for i, lineage in enumerate(selector.lineages):  # the models took exactly what was charged
+        assert lineage.model.num_timesteps == ledger.counts["train"][i]
+        assert lineage.model.replay_buffer.size() == ledger.counts["train"][i]
+
+
+def test_best_policy_saved_when_found_loads_with_identical_actions(live):
+    selector, best_model, recorder, run_dir = live
+    best = selector.best
+    assert Path(best["path"]).exists()
+    expected = recorder.actions[(best["lineage"], best["iteration"])]
+    np.testing.assert_array_equal(best_model.predict(OBS, deterministic=True)[0], expected)
+    cls = type(selector.lineages[best["lineage"]].model)
+    np.testing.assert_array_equal(cls.load(best["path"]).predict(OBS, deterministic=True)[0], expected)
+    assert best["value"] == max(h["value"] for h in selector.history)
+    state = json.loads((run_dir / "run" / "state.json").read_text())
+    assert state["complete"] and state["best"]["file"] == Path(best["path"]).name
+    assert not (run_dir / "run" / "inflight.json").exists()
+    assert json.loads((run_dir / "run" / "history.json").read_text())[-1]["value"] == selector.history[-1]["value"]
+
+
+def test_tensorboard_tags_read_back(live):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    selector, _, _, run_dir = live
+    tb = run_dir / "tb"
+    for i, lineage in enumerate(selector.lineages):
+        acc = EventAccumulator(str(tb / "selection" / lineage.dirname))
+        acc.Reload()
+        tags = acc.Tags()["scalars"]
+        assert {"selection/value", "selection/iteration"} <= set(tags)
+        mine = [h for h in selector.history if h["lineage"] == i]
+        events = acc.Scalars("selection/value")
+        assert [e.step for e in events] == [h["transitions_spent"] for h in mine]
+        np.testing.assert_allclose([e.value for e in events], [h["value"] for h in mine], rtol=1e-6)
+        sb3 = EventAccumulator(str(tb / "lineages" / lineage.dirname))
+        sb3.Reload()
+        assert any(t.startswith("train/") for t in sb3.Tags()["scalars"]), sb3.Tags()["scalars"]
+    # after the K init iterations every lineage has a finite forecast
+    acc = EventAccumulator(str(tb / "selection" / selector.lineages[0].dirname))
+    acc.Reload()
+    assert {"selection/forecast", "selection/forecast_scale"} <= set(acc.Tags()["scalars"])
+    run = EventAccumulator(str(tb / "manager"))
+    run.Reload()
+    assert {"selection/chosen_lineage", "selection/best_value", "budget/spent", "budget/train", "budget/eval",
+            "budget/lost"} <= set(run.Tags()["scalars"])
+    assert [int(e.value) for e in run.Scalars("selection/chosen_lineage")] == [h["lineage"] for h in selector.history]
+    assert run.Scalars("selection/best_value")[-1].value == pytest.approx(selector.best["value"])
+
+
+def test_history_records(live):
+    selector, _, _, _ = live
+    for h in selector.history:
+        assert {"lineage", "name", "iteration", "value", "transitions_spent", "forecast", "scale", "chosen_by",
+                "best_value", "timing"} <= set(h)
+        json.dumps(h, allow_nan=False)
+    after_init = selector.history[K:]
+    assert after_init and all(h["chosen_by"] == "score" for h in after_init)
+    assert all(math.isfinite(h["forecast"]) and h["scale"] > 0 for h in after_init)
+
+
+def test_best_rule_evaluates_pretrained_policies_like_the_bank(bank, tmp_path):
+    selector = ActiveO2O(make_models(), env=pendulum, rule="best", train_steps=TRAIN, eval_steps=EVAL,
+                         run_dir=tmp_path, seed=SEED, pseudo_value=bank.pseudo_value)
+    selector.learn(budget=N * (TRAIN + EVAL))
+    outcome = replay("best", bank, seed=SEED)
+    assert [h["lineage"] for h in selector.history] == outcome.choices == list(range(K))
+    assert [h["value"] for h in selector.history] == list(bank.values[:, 0])
+    assert (selector.best["lineage"], selector.best["iteration"]) == outcome.returned
+    assert selector.ledger.spent == K * EVAL == selector.ledger.total("eval")
+
+
+def test_random_rule_spends_nothing_and_returns_a_pretrained_policy(tmp_path):
+    models = make_models()
+    expected = [m.predict(OBS, deterministic=True)[0] for m in models]
+    selector = ActiveO2O(models, env=pendulum, rule="random", train_steps=TRAIN, eval_steps=EVAL, run_dir=tmp_path,
+                         seed=SEED, pseudo_value=-1000.0)
+    model = selector.learn(budget=N * (TRAIN + EVAL))
+    assert selector.ledger.spent == 0 and selector.history == []
+    best = selector.best
+    assert best["iteration"] == 0 and best["value"] is None
+    np.testing.assert_array_equal(model.predict(OBS, deterministic=True)[0], expected[best["lineage"]])
+
+
+def test_stochastic_starts_live_equals_replay(tmp_path):
+    """Stochastic starts and stochastic evaluation actions: the seeds still make live == replay."""
+    kwargs = {"train_steps": TRAIN, "eval_steps": 2 * EVAL, "seed": 3, "fixed_reset_seed": None,
+              "deterministic": False}
+    bank = record_curve_bank(make_models(2), pendulum, n_iterations=3, **kwargs)
+    selector = ActiveO2O(make_models(2), env=pendulum, rule="fta", run_dir=tmp_path, **kwargs)
+    selector.learn(budget=3 * (TRAIN + 2 * EVAL))
+    outcome = replay("fta", bank, seed=3)
+    assert [h["lineage"] for h in selector.history] == outcome.choices
+    assert [h["value"] for h in selector.history] == [bank.values[h["lineage"], h["iteration"]]
+                                                      for h in selector.history]
+    assert selector.best["value"] == outcome.value
+    assert all(h["eval_episodes"] == 2 for h in selector.history)
+
+
+def test_eval_episodes_charges_what_it_takes(tmp_path):
+    selector = ActiveO2O(make_models(1), env=pendulum, rule="fts", train_steps=TRAIN, eval_episodes=2,
+                         run_dir=tmp_path, seed=0, pseudo_value=-1000.0)
+    # the budget plans for 2 episodes x 50 steps (the eval env's time limit) per evaluation
+    selector.learn(budget=2 * (TRAIN + 100) + 30)
+    assert len(selector.history) == 2
+    assert selector.ledger.total("eval") == 2 * 100 == sum(h["eval_transitions"] for h in selector.history)
+    assert selector.ledger.remaining == 30
+
+
+def test_record_lineage_values_do_not_depend_on_evaluating_the_pretrained_policy():
+    a = record_lineage(make_models(1)[0], pendulum, n_iterations=2, train_steps=TRAIN, eval_steps=EVAL, seed=5)
+    b = record_lineage(make_models(1)[0], pendulum, n_iterations=2, train_steps=TRAIN, eval_steps=EVAL, seed=5,
+                       evaluate_pretrained=False)
+    assert np.isfinite(a.values).all() and np.isnan(b.values[0])
+    np.testing.assert_array_equal(a.values[1:], b.values[1:])
+    assert np.asarray(a).shape == (3,)
+    assert a.train_transitions == 2 * TRAIN and a.eval_transitions == 3 * EVAL

@@ -1,0 +1,89 @@
+"""Bad inputs to ActiveO2O: one clear error each, before any budget is spent."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import pytest
+from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_active import ActiveO2O
+from sb3_active.lineage import LineageError
+
+
+def pendulum() -> gym.Env:
+    return gym.make("Pendulum-v1", max_episode_steps=50)
+
+
+def sac(**kwargs) -> SAC:
+    params = {"policy_kwargs": {"net_arch": [8]}, "learning_starts": 0, "batch_size": 16, "buffer_size": 500, "seed": 0}
+    params.update(kwargs)
+    return SAC("MlpPolicy", pendulum(), **params)
+
+
+def _nothing_spent(run_dir) -> None:
+    assert not (run_dir / "state.json").exists()
+
+
+def test_budget_smaller_than_one_iteration_per_candidate(tmp_path):
+    selector = ActiveO2O([sac(), sac(seed=1), sac(seed=2)], env=pendulum, train_steps=50, eval_steps=50,
+                         run_dir=tmp_path, pseudo_value=-1000.0)
+    with pytest.raises(ValueError, match="too small for rule 'active' with 3 candidates"):
+        selector.learn(budget=250)
+    _nothing_spent(tmp_path)
+    assert all(lineage.model.num_timesteps == 0 for lineage in selector.lineages)
+
+
+def test_spaces_differ_from_the_env(tmp_path):
+    with pytest.raises(LineageError, match="observation space .* differs from the env's"):
+        ActiveO2O([sac()], env="MountainCarContinuous-v0", run_dir=tmp_path)
+
+
+def test_on_policy_model_is_refused(tmp_path):
+    ppo = PPO("MlpPolicy", pendulum(), n_steps=64, policy_kwargs={"net_arch": [8]})
+    with pytest.raises(LineageError, match="on-policy"):
+        ActiveO2O([sac(), ppo], env=pendulum, run_dir=tmp_path)
+
+
+def test_learning_starts_beyond_the_first_iteration(tmp_path):
+    with pytest.raises(LineageError, match="learning_starts=1000 .* never train"):
+        ActiveO2O([sac(learning_starts=1000)], env=pendulum, train_steps=200, run_dir=tmp_path)
+
+
+def test_train_freq_that_would_overshoot(tmp_path):
+    with pytest.raises(LineageError, match="train_freq"):
+        ActiveO2O([TD3("MlpPolicy", pendulum(), train_freq=(1, "episode"), learning_starts=0)], env=pendulum,
+                  train_steps=100, run_dir=tmp_path)
+    with pytest.raises(LineageError, match="train_freq"):
+        ActiveO2O([sac(train_freq=3)], env=pendulum, train_steps=100, run_dir=tmp_path)
+
+
+def test_multi_env_models_and_factories_are_refused(tmp_path):
+    multi = SAC("MlpPolicy", make_vec_env(pendulum, n_envs=2), learning_starts=0, policy_kwargs={"net_arch": [8]})
+    with pytest.raises(LineageError, match="n_envs=2"):
+        ActiveO2O([multi], env=pendulum, run_dir=tmp_path)
+    with pytest.raises(LineageError, match="VecEnv with 2 env"):
+        ActiveO2O([sac()], env=lambda: make_vec_env(pendulum, n_envs=2), run_dir=tmp_path)
+
+
+def test_env_instance_and_missing_env(tmp_path):
+    with pytest.raises(LineageError, match="every lineage needs its own copy"):
+        ActiveO2O([sac()], env=pendulum(), run_dir=tmp_path)
+    with pytest.raises(LineageError, match="env is required"):
+        ActiveO2O([sac()], run_dir=tmp_path)
+
+
+def test_bad_rule_and_settings(tmp_path):
+    with pytest.raises(ValueError, match="unknown selection rule 'greedy'"):
+        ActiveO2O([sac()], env=pendulum, rule="greedy", run_dir=tmp_path)
+    with pytest.raises(ValueError, match="no parameter"):
+        ActiveO2O([sac()], env=pendulum, rule="fta", window=5, run_dir=tmp_path)
+    with pytest.raises(LineageError, match="train_steps must be an integer"):
+        ActiveO2O([sac()], env=pendulum, train_steps=0, run_dir=tmp_path)
+    with pytest.raises(LineageError, match="names must be unique"):
+        ActiveO2O({1: sac(), "1": sac(seed=1)}, env=pendulum, run_dir=tmp_path)
+    with pytest.raises(LineageError, match="models is empty"):
+        ActiveO2O([], env=pendulum, run_dir=tmp_path)
+    with pytest.raises(LineageError, match="time limit"):
+        ActiveO2O([sac()], env=lambda: gym.make("Pendulum-v1", max_episode_steps=None).unwrapped,
+                  eval_episodes=2, run_dir=tmp_path)

@@ -1,0 +1,218 @@
+"""Persistence and resume: SIGKILL mid-iteration, exact resume, lost transitions, refused run dirs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import SAC
+
+from sb3_active import ActiveO2O
+from sb3_active.callbacks import BudgetLedger
+from sb3_active.lineage import EvaluationProtocol, Lineage, resolve_env_factories
+from sb3_active.manager import RunDirError
+
+SCRIPT = textwrap.dedent(
+    """
+    import sys
+
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import SAC, TD3
+
+    from sb3_active import ActiveO2O
+
+    torch.set_num_threads(1)
+    TRAIN, EVAL, N = 100, 50, 8
+    BUDGET = N * (TRAIN + EVAL)
+
+
+    def pendulum():
+        return gym.make("Pendulum-v1", max_episode_steps=50)
+
+
+    def make_models(seed=0):
+        return {
+            "sac": SAC("MlpPolicy", pendulum(), policy_kwargs={"net_arch": [16, 16]}, learning_starts=0,
+                       batch_size=32, buffer_size=3000, seed=seed),
+            "td3": TD3("MlpPolicy", pendulum(), policy_kwargs={"net_arch": [16, 16]}, learning_starts=0,
+                       batch_size=32, buffer_size=3000, seed=seed + 1),
+        }
+
+
+    def make_selector(run_dir, train_steps=TRAIN, seed=0, **kwargs):
+        return ActiveO2O(make_models(seed), env=pendulum, train_steps=train_steps, eval_steps=EVAL, run_dir=run_dir,
+                         seed=2, journal_every=10, pseudo_value=-1200.0, **kwargs)
+
+
+    if __name__ == "__main__":
+        make_selector(sys.argv[1]).learn(BUDGET)
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def script(tmp_path_factory):
+    path = tmp_path_factory.mktemp("script") / "resume_script.py"
+    path.write_text(SCRIPT)
+    spec = importlib.util.spec_from_file_location("resume_script", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return path, module
+
+
+def _deterministic(history):
+    return [{k: v for k, v in h.items() if k != "timing"} for h in history]
+
+
+def _params(model):
+    return {k: v.clone() for k, v in model.policy.state_dict().items()}
+
+
+@pytest.fixture(scope="module")
+def killed(script, tmp_path_factory):
+    """A run killed with SIGKILL in the middle of an iteration (after a few committed ones)."""
+    path, _ = script
+    root = tmp_path_factory.mktemp("killed")
+    run_dir = root / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, str(path), str(run_dir)], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 240
+    try:
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                pytest.fail(f"the run ended before it could be killed: {proc.stderr.read().decode()[-2000:]}")
+            try:
+                state = json.loads((run_dir / "state.json").read_text())
+                journal = json.loads((run_dir / "inflight.json").read_text())
+            except (FileNotFoundError, json.JSONDecodeError):
+                time.sleep(0.01)
+                continue
+            in_flight = journal["base_commit"] == state["commits"]  # not the journal of a finished iteration
+            if len(state["history"]) >= 3 and in_flight and 20 <= journal["spent"] < journal["planned"]:
+                proc.send_signal(signal.SIGKILL)
+                break
+            time.sleep(0.01)
+        else:
+            pytest.fail("the run did not reach its third iteration in time")
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    committed = json.loads((run_dir / "state.json").read_text())
+    return root, run_dir, committed
+
+
+@pytest.fixture(scope="module")
+def reference(script, tmp_path_factory):
+    _, module = script
+    selector = module.make_selector(tmp_path_factory.mktemp("reference") / "run")
+    selector.learn(module.BUDGET)
+    return selector
+
+
+def test_resume_without_charging_reproduces_the_uninterrupted_run(script, killed, reference):
+    _, module = script
+    root, run_dir, committed = killed
+    copy = root / "no_charge"
+    shutil.copytree(run_dir, copy)
+    assert (copy / "inflight.json").exists()
+    resumed = ActiveO2O.load(copy, charge_lost=False)
+    assert len(resumed.history) == len(committed["history"])
+    resumed.learn(module.BUDGET)
+    assert _deterministic(resumed.history) == _deterministic(reference.history)
+    assert resumed.best["value"] == reference.best["value"]
+    assert resumed.ledger.counts == reference.ledger.counts
+    (entry,) = resumed.manager.interruptions
+    assert not entry["charged"] and entry["lost"] >= 20 and entry["after_step"] == len(committed["history"])
+    for mine, theirs in zip(resumed.lineages, reference.lineages):  # same weights, bit for bit
+        for key, value in _params(theirs.model).items():
+            assert th.equal(_params(mine.model)[key], value), key
+
+
+def test_resume_charges_lost_transitions_and_never_repeats_a_finished_iteration(script, killed):
+    _, module = script
+    root, run_dir, committed = killed
+    copy = root / "charge"
+    shutil.copytree(run_dir, copy)
+    journal = json.loads((copy / "inflight.json").read_text())
+    resumed = ActiveO2O.load(copy)
+    ledger = resumed.ledger
+    (entry,) = resumed.manager.interruptions
+    assert entry["charged"] and entry["lineage"] == journal["lineage"]
+    assert journal["spent"] <= entry["lost"] <= min(journal["planned"], journal["spent"] + 10)
+    assert ledger.total("lost") == entry["lost"]
+    # a journal left behind by a second crash right after this commit is not charged twice
+    (copy / "inflight.json").write_text(json.dumps(journal))
+    resumed = ActiveO2O.load(copy)
+    assert resumed.ledger.total("lost") == entry["lost"] and len(resumed.manager.interruptions) == 1
+    resumed.learn(module.BUDGET)
+    history = resumed.history
+    assert _deterministic(history[: len(committed["history"])]) == _deterministic(committed["history"])
+    for i in range(2):  # each lineage's iterations are 1, 2, 3, ... : none repeated, none skipped
+        assert [h["iteration"] for h in history if h["lineage"] == i] == list(
+            range(1, 1 + sum(h["lineage"] == i for h in history))
+        )
+    ledger = resumed.ledger
+    assert ledger.spent == ledger.total("train") + ledger.total("eval") + entry["lost"] <= module.BUDGET
+    assert ledger.total("train") == module.TRAIN * len(history)
+    assert len(history) == resumed.manager.state.n_iterations < module.N  # the lost transitions cost an iteration
+
+
+def test_a_complete_run_resumes_to_itself_and_other_runs_are_refused(script, reference):
+    _, module = script
+    run_dir = reference.run_dir
+    again = module.make_selector(run_dir)  # same config, same pretrained models: resumes
+    assert _deterministic(again.history) == _deterministic(reference.history)
+    best = again.learn(module.BUDGET)
+    assert again.ledger.spent == reference.ledger.spent and len(again.history) == len(reference.history)
+    obs = np.zeros((2, 3), dtype=np.float32)
+    np.testing.assert_array_equal(best.predict(obs, deterministic=True)[0],
+                                  type(best).load(reference.best["path"]).predict(obs, deterministic=True)[0])
+    with pytest.raises(RunDirError, match="budget"):
+        again.learn(module.BUDGET + 150)
+    with pytest.raises(RunDirError, match="train_steps: run dir has 100, given 50"):
+        module.make_selector(run_dir, train_steps=50)
+    with pytest.raises(RunDirError, match="fingerprints"):
+        module.make_selector(run_dir, seed=7)
+    with pytest.raises(RunDirError, match="no started sb3-active run"):
+        ActiveO2O.load(run_dir / "nowhere")
+
+
+def test_lineage_save_restore_continues_bit_for_bit(tmp_path):
+    def make():
+        return SAC("MlpPolicy", gym.make("Pendulum-v1", max_episode_steps=50), policy_kwargs={"net_arch": [16]},
+                   learning_starts=0, batch_size=16, buffer_size=120, seed=3)
+
+    env_factory, eval_factory = resolve_env_factories(lambda: gym.make("Pendulum-v1", max_episode_steps=50), None, 0)
+    protocol = EvaluationProtocol(50)
+    lineage = Lineage(make(), 0, "a", env_factory, eval_factory, protocol, seed=4)
+    ledger = BudgetLedger(10_000, 1)
+    manifest = lineage.save(tmp_path)
+    for _ in range(2):  # 160 rows into a 120-row ring buffer: the restore must handle the wrap-around
+        lineage.fine_tune(80, ledger)
+        manifest = lineage.save(tmp_path)
+    restored = Lineage.restore(tmp_path, manifest, SAC, 0, env_factory, eval_factory, protocol, seed=4)
+    a, b = lineage.model.replay_buffer, restored.model.replay_buffer
+    assert (a.pos, a.full) == (b.pos, b.full) == (40, True)
+    for name in ("observations", "actions", "rewards", "next_observations", "dones", "timeouts"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert lineage.rng_state == restored.rng_state and restored.iteration == 2
+    lineage.fine_tune(80, ledger)
+    restored.fine_tune(80, ledger)
+    assert lineage.evaluate().value == restored.evaluate().value
+    for key, value in _params(lineage.model).items():
+        assert th.equal(_params(restored.model)[key], value)
