@@ -267,6 +267,41 @@ def env_factories(data: Any, fixed_reset_seed: int | None) -> tuple[Callable[[],
 
 
 # ---------------------------------------------------------------------------- pretraining
+def attach_offline_data(model: Any, data: Any) -> None:
+    """Give a (loaded) candidate its offline data back: ours keep it for fine-tuning, a stock SB3 model
+    gets it in its replay buffer, exactly as ``sb3_active.offline.pretrain`` attached it."""
+    from sb3_active.offline import set_offline_data
+
+    set_offline_data(model, data)
+
+
+def _progress_callback(progress: Callable[[int], None] | None, total: int) -> Any:
+    """An SB3 callback reporting ``on_step`` counts to ``progress`` (a ``ProgressReporter``) in ~100 reports."""
+    if progress is None:
+        return None
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    every = max(1, total // 100)
+
+    class _Report(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.pending = 0
+
+        def _on_step(self) -> bool:
+            self.pending += 1
+            if self.pending >= every:
+                progress(self.pending)
+                self.pending = 0
+            return True
+
+        def _on_training_end(self) -> None:
+            progress(self.pending)
+            self.pending = 0
+
+    return _Report()
+
+
 def pretrain_candidate(
     spec: dict[str, Any],
     dataset_id: str,
@@ -274,6 +309,7 @@ def pretrain_candidate(
     model_path: str,
     tensorboard_log: str | None,
     device: str = "auto",
+    progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Job: build candidate ``spec`` on the dataset's env, pretrain it offline, save it atomically.
 
@@ -281,6 +317,7 @@ def pretrain_candidate(
 
     :param spec: ``CandidateSpec.to_dict()``
     :param model_path: where the pretrained model is saved (``.zip``)
+    :param progress: called with the number of gradient steps done since the last call
     :return: summary ``{"name", "algo", "seed", "pretrain_steps", "seconds", "model_path"}``
     """
     from sb3_active.data import load_dataset
@@ -291,7 +328,8 @@ def pretrain_candidate(
     env = data.make_env(eval=False)
     model = build_model(candidate, env, seed=seed, tensorboard_log=tensorboard_log, device=device)
     start = time.perf_counter()
-    pretrain(model, data, candidate.pretrain_steps, progress_bar=False)
+    callback = _progress_callback(progress, candidate.pretrain_steps)
+    pretrain(model, data, candidate.pretrain_steps, callback=callback, progress_bar=False)
     seconds = time.perf_counter() - start
     path = Path(model_path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -364,18 +402,28 @@ def pretrain_candidates(
         + (f" on backend '{backend}'" if jobs else "")
     )
     if jobs:
-        bar = _progress(len(jobs), "pretraining", "candidate", progress_bar)
+        total = sum(config.candidates[i].pretrain_steps for i in index_of_job)
+        bar = _progress(total, f"pretraining {len(jobs)} candidates", "step", progress_bar)
+        n_done = 0
 
         def finished(j: int, summary: dict[str, Any]) -> None:
+            nonlocal n_done
             i = index_of_job[j]
             candidate = config.candidates[i]
             _write_json(paths.candidate_file(candidate.name), {"spec": candidate.to_dict(), "summary": summary})
             summaries[i] = {**summary, "skipped": False}
-            bar.set_postfix_str(f"{candidate.name} {summary['seconds']:.0f}s")
-            bar.update(1)
+            n_done += 1
+            bar.set_postfix_str(f"{n_done}/{len(jobs)} done, last {candidate.name} {summary['seconds']:.0f}s")
 
         try:
-            run_jobs(jobs, backend=backend, workers=workers, address=address, on_result=finished)
+            run_jobs(
+                jobs,
+                backend=backend,
+                workers=workers,
+                address=address,
+                on_result=finished,
+                on_progress=(lambda _j, n: bar.update(n)) if progress_bar else None,
+            )
         finally:
             bar.close()
     return [s for s in summaries if s is not None]
@@ -384,10 +432,8 @@ def pretrain_candidates(
 def load_pretrained(config: ExperimentConfig, paths: RunPaths, data: Any, names: list[str] | None = None) -> dict[str, Any]:
     """Load the pretrained candidates of a run dir, ready to fine-tune (offline data attached).
 
-    Our offline algorithms get ``set_offline_data(data)``; a stock SB3 model gets its replay
-    buffer refilled with the dataset (what its "pretraining" trained on).
+    Every model gets its offline data back (:func:`attach_offline_data`), as after pretraining.
     """
-    from sb3_active.data import fill_replay_buffer
     from sb3_active.zoo import algorithm_registry
 
     registry = algorithm_registry()
@@ -404,10 +450,7 @@ def load_pretrained(config: ExperimentConfig, paths: RunPaths, data: Any, names:
             continue
         cls = registry[candidate.algo]
         model = cls.load(paths.model_path(candidate.name), env=env, device=config.device)
-        if hasattr(model, "set_offline_data"):
-            model.set_offline_data(data)
-        else:
-            fill_replay_buffer(model.replay_buffer, data)
+        attach_offline_data(model, data)
         models[candidate.name] = model
     return models
 
@@ -465,13 +508,14 @@ def record_lineage_job(
     n_iterations: int,
     out_path: str,
     tensorboard_log: str | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Job: fine-tune one pretrained candidate alone for ``n_iterations`` and record its values.
 
     :return: ``{"name", "index", "values": [v_0..v_N], ...}`` also written to ``out_path``
     """
     from sb3_active.active import record_lineage
-    from sb3_active.data import fill_replay_buffer, load_dataset
+    from sb3_active.data import load_dataset
     from sb3_active.zoo import algorithm_registry
 
     candidate = CandidateSpec.from_dict(spec)
@@ -479,10 +523,8 @@ def record_lineage_job(
     cls = algorithm_registry()[candidate.algo]
     env = data.make_env(eval=False, fixed_reset_seed=config["fixed_reset_seed"])
     model = cls.load(model_path, env=env, device=config["device"])
-    if hasattr(model, "set_offline_data"):
-        model.set_offline_data(data)
-    else:
-        fill_replay_buffer(model.replay_buffer, data)
+    attach_offline_data(model, data)
+    callback = _progress_callback(progress, n_iterations * config["train_steps"])
     train_env, eval_env = env_factories(data, config["fixed_reset_seed"])
     start = time.perf_counter()
     result = record_lineage(
@@ -498,6 +540,7 @@ def record_lineage_job(
         lineage_index=index,
         name=candidate.name,
         tensorboard_log=tensorboard_log,
+        callbacks=() if callback is None else (callback,),
     )
     record = {
         "name": candidate.name,
@@ -572,15 +615,24 @@ def record_bank(
         index_of_job.append(i)
     _say(f"Recording {len(jobs)} of {len(config.candidates)} lineages for {n} iterations on backend '{backend}'")
     if jobs:
-        bar = _progress(len(jobs), "curve bank", "lineage", progress_bar)
+        bar = _progress(len(jobs) * n * config.train_steps, f"curve bank, {len(jobs)} lineages", "step", progress_bar)
+        n_done = 0
 
         def finished(j: int, rec: dict[str, Any]) -> None:
+            nonlocal n_done
             records[index_of_job[j]] = rec
-            bar.set_postfix_str(f"{rec['name']} {rec['seconds']:.0f}s")
-            bar.update(1)
+            n_done += 1
+            bar.set_postfix_str(f"{n_done}/{len(jobs)} done, last {rec['name']} {rec['seconds']:.0f}s")
 
         try:
-            run_jobs(jobs, backend=backend, workers=workers, address=address, on_result=finished)
+            run_jobs(
+                jobs,
+                backend=backend,
+                workers=workers,
+                address=address,
+                on_result=finished,
+                on_progress=(lambda _j, n: bar.update(n)) if progress_bar else None,
+            )
         finally:
             bar.close()
     assert all(r is not None for r in records)

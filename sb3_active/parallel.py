@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import threading
 import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -48,6 +49,46 @@ class Job:
     name: str
     function: Callable[..., Any]
     kwargs: dict[str, Any]
+
+
+class ProgressReporter:
+    """Picklable ``report(n)`` handed to a job as its ``progress`` argument: "n more units done".
+
+    The driver turns the reports of every job into one progress bar (``run_jobs(on_progress=...)``).
+    Reports travel through a queue (a ``multiprocessing`` manager queue locally, a
+    ``ray.util.queue.Queue`` on Ray), or straight to the callback for in-process jobs.
+    """
+
+    def __init__(self, index: int, queue: Any = None, callback: Callable[[int, int], None] | None = None) -> None:
+        self.index = index
+        self.queue = queue
+        self.callback = callback
+
+    def __call__(self, n: int) -> None:
+        if n <= 0:
+            return
+        if self.callback is not None:
+            self.callback(self.index, int(n))
+        elif self.queue is not None:
+            self.queue.put((self.index, int(n)))
+
+
+def _drain(queue: Any, on_progress: Callable[[int, int], None], stop: threading.Event) -> None:
+    """Driver thread: forward the jobs' progress reports to ``on_progress`` until ``stop`` (then flush)."""
+    import queue as queue_module
+
+    while True:
+        try:
+            index, n = queue.get(timeout=0.1)
+        except (queue_module.Empty, EOFError, OSError, BrokenPipeError):
+            if stop.is_set():
+                return
+            continue
+        except Exception:  # noqa: BLE001 - ray.util.queue.Empty is not a queue.Empty
+            if stop.is_set():
+                return
+            continue
+        on_progress(index, n)
 
 
 def default_workers(n_jobs: int) -> int:
@@ -83,6 +124,7 @@ def run_jobs(
     address: str | None = None,
     threads_per_job: int = 1,
     on_result: Callable[[int, Any], None] | None = None,
+    on_progress: Callable[[int, int], None] | None = None,
 ) -> list[Any]:
     """Run independent jobs and return their results in job order.
 
@@ -94,6 +136,8 @@ def run_jobs(
     :param threads_per_job: torch threads inside each job (the same on every backend, for identical results)
     :param on_result: called as ``on_result(job_index, result)`` in the driver as each job finishes
         (in completion order), e.g. to save it at once (resumable) or advance a progress bar
+    :param on_progress: if given, every job function receives a ``progress`` keyword argument, a
+        :class:`ProgressReporter`; its reports arrive in the driver as ``on_progress(job_index, n)``
     :raises JobError: when a job fails (the others are cancelled); names the job
     """
     if backend not in BACKENDS:
@@ -110,23 +154,68 @@ def run_jobs(
         if on_result is not None:
             on_result(index, value)
 
-    if backend == "ray":
-        _run_ray(jobs, workers, address, threads_per_job, env, finished)
-        return results
     n_workers = default_workers(len(jobs)) if workers is None else workers
-    if n_workers == 0:
+    if backend == "local" and n_workers == 0:
         for i, job in enumerate(jobs):
+            kwargs = dict(job.kwargs)
+            if on_progress is not None:
+                kwargs["progress"] = ProgressReporter(i, callback=on_progress)
             try:
-                value = _run_job(job.function, job.kwargs, threads_per_job, env)
+                value = _run_job(job.function, kwargs, threads_per_job, env)
             except JobError as exc:
                 raise JobError(f"job '{job.name}' failed: {exc}") from None
             finished(i, value)
         return results
+
+    queue: Any = None
+    manager: Any = None
+    if on_progress is not None:
+        if backend == "ray":
+            _init_ray(len(jobs), workers, address, env)
+            from ray.util.queue import Queue
+
+            queue = Queue()
+        else:
+            manager = multiprocessing.get_context("spawn").Manager()
+            queue = manager.Queue()
+    kwargs_of = []
+    for i, job in enumerate(jobs):
+        kwargs = dict(job.kwargs)
+        if queue is not None:
+            kwargs["progress"] = ProgressReporter(i, queue=queue)
+        kwargs_of.append(kwargs)
+    stop = threading.Event()
+    drain = None
+    if queue is not None:
+        drain = threading.Thread(target=_drain, args=(queue, on_progress, stop), daemon=True)
+        drain.start()
+    try:
+        if backend == "ray":
+            _run_ray(jobs, kwargs_of, workers, address, threads_per_job, env, finished)
+        else:
+            _run_local(jobs, kwargs_of, n_workers, threads_per_job, env, finished)
+    finally:
+        stop.set()
+        if drain is not None:
+            drain.join(timeout=5)
+        if manager is not None:
+            manager.shutdown()
+        if queue is not None and backend == "ray":
+            queue.shutdown()
+    return results
+
+
+def _run_local(
+    jobs: Sequence[Job],
+    kwargs_of: list[dict[str, Any]],
+    n_workers: int,
+    threads: int,
+    env: dict[str, str],
+    finished: Callable[[int, Any], None],
+) -> None:
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(n_workers, len(jobs)), mp_context=context) as pool:
-        futures = {
-            pool.submit(_run_job, job.function, job.kwargs, threads_per_job, env): i for i, job in enumerate(jobs)
-        }
+        futures = {pool.submit(_run_job, job.function, kwargs_of[i], threads, env): i for i, job in enumerate(jobs)}
         pending = set(futures)
         try:
             while pending:
@@ -144,17 +233,9 @@ def run_jobs(
             for future in pending:
                 future.cancel()
             raise
-    return results
 
 
-def _run_ray(
-    jobs: Sequence[Job],
-    workers: int | None,
-    address: str | None,
-    threads: int,
-    env: dict[str, str],
-    finished: Callable[[int, Any], None],
-) -> None:
+def _init_ray(n_jobs: int, workers: int | None, address: str | None, env: dict[str, str]) -> Any:
     try:
         import ray
     except ImportError:
@@ -165,15 +246,27 @@ def _run_ray(
         if address is not None:
             ray.init(address=address, runtime_env={"env_vars": env}, log_to_driver=False)
         else:
-            n_cpus = default_workers(len(jobs)) if not workers else workers
             ray.init(
-                num_cpus=n_cpus,
+                num_cpus=workers or default_workers(n_jobs),
                 include_dashboard=False,
                 runtime_env={"env_vars": env},
                 log_to_driver=False,
             )
+    return ray
+
+
+def _run_ray(
+    jobs: Sequence[Job],
+    kwargs_of: list[dict[str, Any]],
+    workers: int | None,
+    address: str | None,
+    threads: int,
+    env: dict[str, str],
+    finished: Callable[[int, Any], None],
+) -> None:
+    ray = _init_ray(len(jobs), workers, address, env)
     remote = ray.remote(num_cpus=1, max_retries=0)(_run_job)
-    refs = {remote.remote(job.function, job.kwargs, threads, env): i for i, job in enumerate(jobs)}
+    refs = {remote.remote(job.function, kwargs_of[i], threads, env): i for i, job in enumerate(jobs)}
     pending = list(refs)
     try:
         while pending:

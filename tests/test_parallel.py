@@ -12,7 +12,7 @@ from sb3_active.parallel import Job, JobError, default_workers, run_jobs
 TESTS_DIR = str(Path(__file__).resolve().parent)
 
 
-def train_tiny_net(seed: int, steps: int = 30) -> dict:
+def train_tiny_net(seed: int, steps: int = 30, progress=None) -> dict:
     """A small seeded torch regression: its weights depend on the seed and on nothing else."""
     import torch
 
@@ -26,6 +26,8 @@ def train_tiny_net(seed: int, steps: int = 30) -> dict:
         opt.zero_grad()
         loss.backward()
         opt.step()
+        if progress is not None:
+            progress(1)
     return {
         "seed": seed,
         "pid": os.getpid(),
@@ -44,8 +46,15 @@ def jobs(seeds):
 
 
 def test_local_processes_return_results_in_job_order():
-    finished = []
-    results = run_jobs(jobs([3, 1, 2]), backend="local", workers=2, on_result=lambda i, r: finished.append(i))
+    finished, progress = [], {}
+
+    def count(i: int, n: int) -> None:
+        progress[i] = progress.get(i, 0) + n
+
+    results = run_jobs(
+        jobs([3, 1, 2]), backend="local", workers=2, on_result=lambda i, r: finished.append(i), on_progress=count
+    )
+    assert progress == {0: 30, 1: 30, 2: 30}  # every step reported from the worker processes
     assert [r["seed"] for r in results] == [3, 1, 2]
     assert sorted(finished) == [0, 1, 2]
     assert all(r["pid"] != os.getpid() for r in results)  # really in worker processes
@@ -80,7 +89,9 @@ def test_ray_local_instance_gives_the_same_results(monkeypatch):
              runtime_env={"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"],
                                        "MINARI_DATASETS_PATH": os.environ["MINARI_DATASETS_PATH"]}})
     try:
-        on_ray = run_jobs(jobs([0, 1]), backend="ray")
+        progress = {}
+        on_ray = run_jobs(jobs([0, 1]), backend="ray", on_progress=lambda i, n: progress.__setitem__(i, progress.get(i, 0) + n))
+        assert progress == {0: 30, 1: 30}
         with pytest.raises(JobError, match="the broken one"):
             run_jobs([Job(name="the broken one", function=fail, kwargs={"message": "boom"})], backend="ray")
     finally:
