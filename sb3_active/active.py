@@ -42,6 +42,7 @@ from sb3_active.lineage import (
     check_model,
     class_path,
     lineage_names,
+    offline_data_of,
     policy_fingerprint,
     record_curve_bank,
     record_lineage,
@@ -141,7 +142,7 @@ class ActiveO2O:
         env_factory, eval_factory = resolve_env_factories(env, eval_env, fixed_reset_seed, items)
         protocol = EvaluationProtocol(eval_steps, eval_episodes, deterministic)
         env_id = self._check_inputs(names, items, train_steps, env_factory, eval_factory, protocol)
-        offline = [getattr(m, "offline_data", None) for m in items]
+        offline = [offline_data_of(m) for m in items]
         config = {
             "format": RUN_FORMAT,
             "version": RUN_VERSION,

@@ -126,6 +126,25 @@ def apply_rng(state: Mapping[str, Any], action_space: gym.Space | None = None) -
         action_space.np_random.bit_generator.state = state["action_space"]
 
 
+def offline_data_of(model: BaseAlgorithm) -> Any:
+    """The ``OfflineData`` a model samples by reference (ours: ``model.offline_data``; a stock model
+    given data by ``sb3_active.offline.set_offline_data``: its replay buffer's), else ``None``."""
+    data = getattr(model, "offline_data", None)
+    if data is None:
+        data = getattr(getattr(model, "replay_buffer", None), "offline_data", None)
+    return data
+
+
+def attach_offline_data(model: BaseAlgorithm, data: Any) -> None:
+    """Re-attach ``data`` to a reloaded model (offline arrays are never saved with it)."""
+    if hasattr(model, "set_offline_data"):
+        model.set_offline_data(data)
+    else:
+        from sb3_active.offline import set_offline_data
+
+        set_offline_data(model, data)
+
+
 def seed_global_rng(seed: int) -> None:
     """Seed torch, numpy's global generator and python ``random`` from one seed."""
     th.manual_seed(seed)
@@ -207,7 +226,7 @@ def resolve_env_factories(
         raise LineageError(f"{what} must be an env id, an EnvSpec or a zero-argument env factory, got {value!r}.")
 
     if env is None:
-        data = [getattr(m, "offline_data", None) for m in models]
+        data = [offline_data_of(m) for m in models]
         if not data or any(d is None for d in data):
             raise LineageError(
                 "env is required: ActiveO2O fine-tunes online and builds one env per lineage. "
@@ -415,7 +434,7 @@ def _buffer_scalars(buffer: Any) -> dict[str, Any]:
     return {
         k: (v.item() if isinstance(v, np.generic) else v)
         for k, v in vars(buffer).items()
-        if isinstance(v, (bool, int, float, np.integer, np.floating, np.bool_))
+        if isinstance(v, (bool, int, float, str, np.integer, np.floating, np.bool_))
     }
 
 
@@ -550,7 +569,7 @@ class Lineage:
         self.eval_env_factory = eval_env_factory
         self.protocol = protocol
         self.seed = int(seed)
-        self.offline_data = offline_data if offline_data is not None else getattr(model, "offline_data", None)
+        self.offline_data = offline_data if offline_data is not None else offline_data_of(model)
         self.log_interval = log_interval
         #: fine-tuning iterations done (the newest policy is π^iteration)
         self.iteration = 0
@@ -678,7 +697,7 @@ class Lineage:
         with isolated_rng():  # building the model draws weights we then overwrite: keep the caller's streams
             model = model_class.load(folder / manifest["model"], env=None, device=device)
             if offline_data is not None:
-                model.set_offline_data(offline_data)
+                attach_offline_data(model, offline_data)
         lineage = cls(model, index, manifest["name"], env_factory, eval_env_factory, protocol, seed,
                       offline_data=offline_data, log_interval=log_interval)
         lineage.iteration = t
@@ -689,7 +708,7 @@ class Lineage:
         else:
             model.load_replay_buffer(folder / manifest["buffer"])
             if offline_data is not None:
-                model.set_offline_data(offline_data)
+                attach_offline_data(model, offline_data)
         if int(model.num_timesteps) != int(manifest["num_timesteps"]):
             raise LineageError(f"{folder}: model file and manifest disagree on num_timesteps; the run dir is corrupt.")
         return lineage
@@ -845,7 +864,7 @@ def record_curve_bank(
         env_id = probe.spec.id if probe.spec is not None else None
         probe.close()
     if dataset_id is None:
-        data = getattr(items[0], "offline_data", None)
+        data = offline_data_of(items[0])
         dataset_id = getattr(data, "dataset_id", None)
     if eval_episodes is not None:
         eval_cost_note = {"eval_episodes": eval_episodes}

@@ -54,6 +54,7 @@ from sb3_active.lineage import (
     Lineage,
     LineageError,
     atomic_write_json,
+    attach_offline_data,
     import_class,
     measure_pseudo_value,
 )
@@ -556,7 +557,7 @@ class ActiveSelectionManager:
         cls = type(source.model)
         model = cls.load(self.policy_file(lineage, iteration), device=source.model.device)
         if source.offline_data is not None:
-            model.set_offline_data(source.offline_data)
+            attach_offline_data(model, source.offline_data)
         return model
 
     def close(self) -> None:
