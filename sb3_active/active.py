@@ -127,7 +127,7 @@ class ActiveO2O:
         pseudo_value: float | None = None,
         pseudo_value_episodes: int = 10,
         keep_policies: bool = False,
-        journal_every: int = 100,
+        journal_every: int = 10,
         callbacks: Sequence[SelectionCallback | BaseCallback] = (),
         rule_kwargs: Mapping[str, Any] | None = None,
         charge_lost: bool = True,

@@ -64,6 +64,7 @@ __all__ = ["RUN_FORMAT", "RUN_VERSION", "ActiveSelectionManager", "RunDirError"]
 
 RUN_FORMAT = "sb3-active/run"
 RUN_VERSION = 1
+_JOURNAL_WIDTH = 1024  # bytes of an inflight.json record
 
 #: config keys that must match for a run dir to be resumed
 IDENTITY_KEYS = (
@@ -168,7 +169,7 @@ class ActiveSelectionManager:
         pseudo_value: float | None = None,
         pseudo_value_episodes: int = 10,
         keep_policies: bool = False,
-        journal_every: int = 100,
+        journal_every: int = 10,
         callbacks: Sequence[SelectionCallback | BaseCallback] = (),
         verbose: int = 0,
     ) -> None:
@@ -199,7 +200,10 @@ class ActiveSelectionManager:
         self.commits = 0
         self.complete = False
         self._journal: dict[str, Any] | None = None
+        self._journal_fd: int | None = None
         self._journal_time = 0.0
+        #: an iteration was interrupted in this process: the in-memory lineage is half-trained
+        self.interrupted = False
 
     # ----------------------------------------------------------------------------------- properties
     @property
@@ -237,6 +241,11 @@ class ActiveSelectionManager:
     # ------------------------------------------------------------------------------------- the loop
     def run(self, budget: int, progress_bar: bool = False) -> None:
         """Spend ``budget`` (or resume spending it): the loop of the module docstring."""
+        if self.interrupted:
+            raise RunDirError(
+                f"an iteration of this run was interrupted in this process, so its in-memory lineage is half "
+                f"fine-tuned. Fix: reopen the run with ActiveO2O.load({str(self.run_dir)!r}) to resume it from disk."
+            )
         n_iterations = self.plan(budget)
         if self.state is None:
             self._start(budget, n_iterations)
@@ -283,8 +292,12 @@ class ActiveSelectionManager:
             t1 = time.perf_counter()
             evaluation = lineage.evaluate(ledger, iteration=iteration)
             t2 = time.perf_counter()
-        finally:
-            journal_time, self._journal_time = self._journal_time, 0.0
+        except BaseException:
+            # leave inflight.json on disk: a resume charges what this iteration spent
+            self.interrupted = True
+            self._journal_close(keep_file=True)
+            raise
+        journal_time, self._journal_time = self._journal_time, 0.0
         state.record(i, evaluation.value, fine_tuned=fine_tunes)
         best = state.best
         assert best is not None
@@ -357,10 +370,13 @@ class ActiveSelectionManager:
         self._load_state(saved)
         journal_file = self.run_dir / "inflight.json"
         if journal_file.exists():
-            journal = json.loads(journal_file.read_text())
+            journal = json.loads(journal_file.read_bytes().decode().strip())
             if journal.get("base_commit") == self.commits:  # not yet accounted for
                 assert self.ledger is not None and self.state is not None
-                lost = min(int(journal["planned"]), int(journal["spent"]) + self.journal_every)
+                if journal.get("exact"):
+                    lost = int(journal["spent"])
+                else:  # killed: up to journal_every - 1 transitions after the last journal mark, plus the one in flight
+                    lost = min(int(journal["planned"]), int(journal["spent"]) + self.journal_every)
                 lost = min(lost, self.ledger.remaining)
                 entry = {
                     "lineage": int(journal["lineage"]),
@@ -464,6 +480,7 @@ class ActiveSelectionManager:
         }
 
     def _journal_open(self, i: int, iteration: int, planned: int) -> None:
+        """Create ``inflight.json`` (atomically) and keep it open for cheap in-place progress updates."""
         assert self.ledger is not None
         self._journal = {
             "base_commit": self.commits,
@@ -474,8 +491,19 @@ class ActiveSelectionManager:
             "spent": 0,
             "journal_every": self.journal_every,
         }
-        self._write_journal()
+        path = self.run_dir / "inflight.json"
+        tmp = path.with_name(f".inflight.json.tmp-{os.getpid()}")
+        tmp.write_bytes(self._journal_record())
+        os.replace(tmp, path)
+        self._journal_fd = os.open(path, os.O_WRONLY)
         self.ledger.listeners.append(self._journal_listener)
+
+    def _journal_record(self) -> bytes:
+        # fixed width, so every update overwrites the whole record with one small pwrite: a process
+        # killed at any instant leaves either the old or the new record (the page cache keeps it)
+        record = json.dumps(self._journal).encode()
+        assert len(record) < _JOURNAL_WIDTH, record
+        return record.ljust(_JOURNAL_WIDTH)
 
     def _journal_listener(self, lineage: int, kind: str, n: int) -> None:
         journal = self._journal
@@ -485,21 +513,22 @@ class ActiveSelectionManager:
         journal["spent"] = before + n
         if journal["spent"] // self.journal_every != before // self.journal_every:
             t0 = time.perf_counter()
-            self._write_journal()
+            os.pwrite(self._journal_fd, self._journal_record(), 0)
             self._journal_time += time.perf_counter() - t0
 
-    def _write_journal(self) -> None:
-        path = self.run_dir / "inflight.json"
-        tmp = path.with_name(f".inflight.json.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps(self._journal))
-        os.replace(tmp, path)  # no fsync: a killed process's writes survive in the page cache
-
-    def _journal_close(self) -> None:
+    def _journal_close(self, keep_file: bool = False) -> None:
         assert self.ledger is not None
-        self.ledger.listeners.remove(self._journal_listener)
+        if self._journal_listener in self.ledger.listeners:
+            self.ledger.listeners.remove(self._journal_listener)
+        if self._journal_fd is not None:
+            if keep_file and self._journal is not None:
+                self._journal["exact"] = True  # interrupted in-process: the count is exact
+                os.pwrite(self._journal_fd, self._journal_record(), 0)
+            os.close(self._journal_fd)
+            self._journal_fd = None
         self._journal = None
         path = self.run_dir / "inflight.json"
-        if path.exists():
+        if not keep_file and path.exists():
             path.unlink()
 
     def _progress_bar(self) -> Any:

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_active import ActiveO2O
 from sb3_active.callbacks import BudgetLedger
@@ -216,3 +217,36 @@ def test_lineage_save_restore_continues_bit_for_bit(tmp_path):
     assert lineage.evaluate().value == restored.evaluate().value
     for key, value in _params(lineage.model).items():
         assert th.equal(_params(restored.model)[key], value)
+
+
+class _StopAt(BaseCallback):
+    """Raises KeyboardInterrupt (Ctrl-C) at the n-th environment step of a learn() call."""
+
+    def __init__(self, when: int) -> None:
+        super().__init__()
+        self.when, self.calls = when, 0
+
+    def _on_training_start(self) -> None:
+        self.calls += 1
+        self.step = 0
+
+    def _on_step(self) -> bool:
+        self.step += 1
+        if self.calls == 2 and self.step == self.when:
+            raise KeyboardInterrupt
+        return True
+
+
+def test_ctrl_c_mid_iteration_charges_exactly_what_was_spent(script, tmp_path):
+    _, module = script
+    selector = module.make_selector(tmp_path, callbacks=[_StopAt(30)], rule="fta")
+    with pytest.raises(KeyboardInterrupt):
+        selector.learn(module.BUDGET)
+    assert len(selector.history) == 1
+    with pytest.raises(RunDirError, match="interrupted in this process"):
+        selector.learn(module.BUDGET)
+    resumed = ActiveO2O.load(tmp_path)
+    (entry,) = resumed.manager.interruptions
+    assert entry["lost"] == 30 == resumed.ledger.total("lost") and entry["iteration"] == 1
+    resumed.learn(module.BUDGET)
+    assert resumed.ledger.spent == resumed.ledger.total("train") + resumed.ledger.total("eval") + 30
