@@ -96,55 +96,53 @@ def forecast(values: Sequence[float] | np.ndarray, window: int, horizon: int) ->
     :param horizon: how many iterations after the last value to predict (``δ ≥ 0``)
     :return: the :class:`Forecast`
     """
-    v = np.asarray(values, dtype=np.float64).reshape(-1)
-    if v.size == 0:
+    # Plain floats, not numpy: windows are a handful of points, and rules call this K times per choice.
+    v = (
+        np.asarray(values, dtype=np.float64).reshape(-1).tolist()
+        if isinstance(values, np.ndarray)
+        else values
+    )
+    v = [float(x) for x in v]
+    if not v:
         raise ValueError("forecast() needs at least one value; start a lineage with V = [v_R, v_R].")
-    if not np.all(np.isfinite(v)):
-        raise ValueError(
-            f"forecast() got non-finite values {v.tolist()}; every value estimate must be finite."
-        )
-    if int(window) != window or window < 1:
+    if not all(math.isfinite(x) for x in v):
+        raise ValueError(f"forecast() got non-finite values {v}; every value estimate must be finite.")
+    if isinstance(window, bool) or int(window) != window or window < 1:
         raise ValueError(f"window must be an integer >= 1, got {window!r}.")
-    if int(horizon) != horizon or horizon < 0:
+    if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 0:
         raise ValueError(f"horizon must be an integer >= 0, got {horizon!r}.")
     window, horizon = int(window), int(horizon)
 
-    magnitude = float(np.max(np.abs(v)))
+    n = min(window, len(v))
+    magnitude = max(abs(x) for x in v)
     if magnitude == 0.0:
         # Every value is exactly zero: a flat line at zero.
-        eps = _FLOAT_TINY
-        n = min(window, v.size)
-        return Forecast(0.0, math.inf if n < 3 else eps, n, 0.0, math.inf if n < 3 else 0.0)
-    full_range = float(np.max(v / magnitude) - np.min(v / magnitude))  # in units of `magnitude`
-    eps = EPS_REL * magnitude * (full_range if full_range > 0.0 else 1.0)
-    eps = max(eps, _FLOAT_TINY)
+        return Forecast(0.0, math.inf if n < 3 else _FLOAT_TINY, n, 0.0, math.inf if n < 3 else 0.0)
+    full_range = max(v) / magnitude - min(v) / magnitude  # in units of `magnitude`, no overflow
+    eps = max(EPS_REL * magnitude * (full_range if full_range > 0.0 else 1.0), _FLOAT_TINY)
 
-    n = min(window, v.size)
-    u = v[-n:] / magnitude  # in [-1, 1]
-    u_mean = float(np.mean(u))
-    d = u - u_mean
-    spread = float(np.max(np.abs(d)))
-    # Times centred on the window: x̄ = 0, S_xx = n (n² − 1) / 12.
-    x = np.arange(n, dtype=np.float64) - (n - 1) / 2.0
-    t_new = (n - 1) / 2.0 + horizon  # t' − x̄
+    u = [x / magnitude for x in v[-n:]]  # in [-1, 1]
+    u_mean = math.fsum(u) / n
+    d = [x - u_mean for x in u]
+    spread = max(abs(x) for x in d)
     if n == 1:
-        return Forecast(_clip(float(v[-1])), math.inf, 1, 0.0, math.inf)
+        return Forecast(_clip(v[-1]), math.inf, 1, 0.0, math.inf)
+    # Times centred on the window: x̄ = 0, S_xx = n (n² − 1) / 12; t' − x̄ = (n − 1)/2 + horizon.
+    half = (n - 1) / 2.0
     s_xx = n * (n * n - 1) / 12.0
+    t_new = half + horizon
     if spread == 0.0:
         slope_d = 0.0
         resid_ss = 0.0
     else:
-        dn = d / spread  # in [-1, 1]
-        slope_d = float(np.dot(x, dn) / s_xx)
-        resid = dn - slope_d * x
-        resid_ss = float(np.dot(resid, resid))
-    pred = u_mean + spread * slope_d * t_new
-    mean = _clip(magnitude * pred)
+        dn = [x / spread for x in d]  # in [-1, 1]
+        slope_d = math.fsum((k - half) * y for k, y in enumerate(dn)) / s_xx
+        resid_ss = math.fsum((y - slope_d * (k - half)) ** 2 for k, y in enumerate(dn))
+    mean = _clip(magnitude * (u_mean + spread * slope_d * t_new))
     slope = _clip(magnitude * (spread * slope_d))
     if n < 3:
         return Forecast(mean, math.inf, n, slope, math.inf)
     s_d = math.sqrt(resid_ss / (n - 2))
     residual_std = magnitude * (spread * s_d)
-    scale = magnitude * (spread * s_d * math.sqrt(1.0 + 1.0 / n + t_new * t_new / s_xx))
-    scale = _clip(scale)
+    scale = _clip(magnitude * (spread * s_d * math.sqrt(1.0 + 1.0 / n + t_new * t_new / s_xx)))
     return Forecast(mean, max(scale, eps), n, slope, _clip(residual_std))

@@ -18,6 +18,8 @@ PURE_MODULES = [
     "sb3_active.forecast",
     "sb3_active.strategies",
     "sb3_active.bank",
+    "sb3_active.synthetic",
+    "sb3_active.planning",
 ]
 
 

@@ -1,0 +1,99 @@
+"""Synthetic curve banks: seeded, with the curve behaviours of the paper's fine-tuning figure."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sb3_active.bank import CurveBank, replay
+from sb3_active.synthetic import (
+    CURVE_KINDS,
+    MIXES,
+    CurveParams,
+    make_synthetic_bank,
+    sample_curve,
+    synthetic_problems,
+)
+
+
+def kind_curves(kind: str, n: int = 200, count: int = 200, **params) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    return np.stack([sample_curve(kind, n, rng, CurveParams(**params)) for _ in range(count)])
+
+
+def test_each_kind_has_its_shape() -> None:
+    n = 200
+    improve = kind_curves("improve").mean(axis=0)
+    assert improve[-1] > improve[0] + 15 and improve[n // 2] > improve[5]
+    stall = kind_curves("stall")
+    assert abs(stall[:, -1].mean() - stall[:, 20].mean()) < 2.0  # flat after a small early gain
+    regress = kind_curves("regress")
+    peaks = regress.argmax(axis=1)
+    assert np.mean(regress[:, -1] < regress.max(axis=1) - 10) > 0.9 and np.median(peaks) < 0.7 * n
+    # warm-up: flat for at least 15 % of N (within noise), then far above the start
+    warm = kind_curves("warmup", collapse_rate=0.0)
+    early = np.abs(warm[:, 1 : int(0.15 * n)] - warm[:, :1]).max(axis=1)
+    assert np.median(early) < 12 and np.mean(warm[:, -1] > warm[:, 0] + 20) > 0.9
+    volatile = np.diff(kind_curves("volatile", collapse_rate=0.0), axis=1).std()
+    calm = np.diff(kind_curves("improve", collapse_rate=0.0), axis=1).std()
+    assert volatile > 3 * calm
+    plateau = kind_curves("plateau", collapse_rate=0.0)
+    assert (
+        abs(plateau[:, 100:].mean() - plateau[:, 20:100].mean()) < 1.0
+        and np.diff(plateau, axis=1).std() > calm
+    )
+    collapses = kind_curves("plateau", collapse_rate=0.2)[:, 1:] < 5.5
+    assert 0.1 < collapses.mean() < 0.35
+
+
+def test_banks_are_seeded_and_scored_on_true_values_with_eval_noise() -> None:
+    a = make_synthetic_bank(6, 40, "paper", seed=3)
+    b = make_synthetic_bank(6, 40, "paper", seed=3)
+    c = make_synthetic_bank(6, 40, "paper", seed=4)
+    np.testing.assert_array_equal(a.values, b.values)
+    assert not np.array_equal(a.values, c.values)
+    assert a.values.shape == (6, 41) and a.true_values is None and a.pseudo_value == 0.0
+    assert [cfg["kind"] for cfg in a.configs] == [name.rsplit("_", 1)[0] for name in a.names]
+    noisy = make_synthetic_bank(6, 40, "paper", seed=3, params=CurveParams(eval_noise=5.0))
+    np.testing.assert_allclose(noisy.true_values, a.values)  # same curves, estimates add noise
+    assert 3.0 < (noisy.values - noisy.true_values).std() < 7.0
+    out = replay("active", noisy)
+    assert out.value == noisy.true_values[out.returned]
+
+
+def test_mixes_draw_their_kinds(tmp_path) -> None:
+    assert set(MIXES) >= {"paper", "warmup", "improving", "volatile"}
+    for weights in MIXES.values():
+        assert set(weights) <= set(CURVE_KINDS) and abs(sum(weights.values()) - 1.0) < 1e-12
+    bank = make_synthetic_bank(400, 5, "warmup", seed=0)
+    kinds = [cfg["kind"] for cfg in bank.configs]
+    assert set(kinds) == {"warmup", "stall", "plateau"} and 0.4 < kinds.count("warmup") / 400 < 0.6
+    only = make_synthetic_bank(5, 5, {"stall": 1.0}, seed=0)
+    assert all(cfg["kind"] == "stall" for cfg in only.configs)
+    assert CurveBank.load(bank.save(tmp_path / "b.json")).metadata["mix"] == "warmup"
+
+
+def test_problem_stream_cycles_over_the_grid() -> None:
+    problems = list(synthetic_problems(10, n_lineages=(2, 3), n_iterations=(5,), mixes=("paper", "warmup")))
+    assert [(d["mix"], d["K"]) for d, _ in problems[:4]] == [
+        ("paper", 2),
+        ("paper", 3),
+        ("warmup", 2),
+        ("warmup", 3),
+    ]
+    assert len({d["seed"] for d, _ in problems}) == 10
+    assert all(bank.values.shape == (d["K"], d["N"] + 1) for d, bank in problems)
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: make_synthetic_bank(3, 5, "nope"), "valid mixes"),
+        (lambda: make_synthetic_bank(3, 5, {"spiky": 1.0}), "valid kinds"),
+        (lambda: make_synthetic_bank(3, 5, {"stall": 0.0}), "not all 0"),
+        (lambda: sample_curve("nope", 5, np.random.default_rng(0)), "valid kinds"),
+    ],
+)
+def test_bad_generator_input(call, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        call()
