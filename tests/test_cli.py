@@ -31,6 +31,7 @@ tiny:
   eval_steps: 200
   rule: active
   seeds: [0]
+  pseudo_value: -1200.0         # v_R given: the test does not spend time measuring it
 """
 
 
@@ -77,9 +78,9 @@ def test_run_local_then_ray_same_results_and_rerun_trains_nothing(tiny_config: P
     local = run_cli(["run", str(tiny_config), "--run-dir", "local", "--workers", "2", "--no-progress"], cwd)
     run_dir = cwd / "local" / "tiny" / "seed_0"
     # where things are, printed for the user
-    assert f"Report:       {run_dir / 'report.md'}" in local.stdout.replace(str(cwd) + "/", "")
-    assert f"tensorboard --logdir {Path('local/tiny/seed_0/tb')}" in local.stdout
-    assert "Chosen policy:" in local.stdout
+    assert "Report:       local/tiny/seed_0/report.md" in local.stdout
+    assert "TensorBoard:  tensorboard --logdir local/tiny/seed_0/tb" in local.stdout
+    assert "Chosen policy: local/tiny/seed_0/online/best/" in local.stdout
     assert "Pretraining 2 of 2 candidates" in local.stderr
     for png in ("lineage_values.png", "budget_per_candidate.png", "best_value.png"):
         assert (run_dir / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

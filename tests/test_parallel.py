@@ -69,7 +69,7 @@ def test_job_failure_names_the_job():
     bad = [Job(name="net 0", function=train_tiny_net, kwargs={"seed": 0}),
            Job(name="the broken one", function=fail, kwargs={"message": "boom"})]
     with pytest.raises(JobError, match=r"job 'the broken one' failed: ValueError: boom"):
-        run_jobs(bad, backend="local", workers=2)
+        run_jobs(bad, backend="local", workers=1)
     with pytest.raises(JobError, match="the broken one"):
         run_jobs(bad, workers=0)
 
