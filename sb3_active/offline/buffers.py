@@ -1,0 +1,341 @@
+"""A replay buffer that samples a shared, read-only ``OfflineData`` by reference plus
+the model's own online transitions.
+
+The offline arrays are never copied into a model: ``shared_offline_tensors(data)``
+wraps them once per dataset as zero-copy torch views (cached per ``OfflineData``
+object, so K models built on one dataset share one copy), and every
+``OfflineReplayBuffer`` only holds a reference. The buffer's own numpy storage
+(SB3's ``ReplayBuffer`` arrays) receives the online transitions; pickling the buffer
+(``save_replay_buffer``) stores those and drops the offline reference.
+
+Sampling modes (``buffer.sampling``):
+
+* ``"union"``  – offline data kept: uniform over offline ∪ online transitions;
+* ``"mixed"``  – each batch takes ``online_fraction`` of its rows from the online
+  transitions and the rest from the offline data (Cal-QL's 50/50);
+* ``"online"`` – online transitions only.
+"""
+
+from __future__ import annotations
+
+import warnings
+import weakref
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_active.data import DatasetError, OfflineData
+
+SAMPLING_MODES = ("union", "mixed", "online")
+
+
+class OfflineReplaySamples(NamedTuple):
+    """A batch; the first six fields are SB3's ``ReplayBufferSamples``.
+
+    Shapes: ``observations``/``next_observations`` ``(B, obs_dim)``, ``actions`` ``(B, act_dim)``
+    scaled to [-1, 1], ``dones``/``rewards`` ``(B, 1)``. Optional extras (``None`` unless asked
+    for): ``returns_to_go`` ``(B, 1)`` Monte-Carlo return of offline rows (``-inf`` for online rows,
+    i.e. no bound), ``next_actions`` ``(B, act_dim)`` the action logged at ``s'`` and
+    ``next_action_mask`` ``(B, 1)`` = 1 where that action exists.
+    """
+
+    observations: th.Tensor
+    actions: th.Tensor
+    next_observations: th.Tensor
+    dones: th.Tensor
+    rewards: th.Tensor
+    discounts: th.Tensor | None = None
+    returns_to_go: th.Tensor | None = None
+    next_actions: th.Tensor | None = None
+    next_action_mask: th.Tensor | None = None
+
+
+def _view(array: np.ndarray) -> th.Tensor:
+    """Zero-copy torch view of a (read-only) numpy array; torch never writes to it."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*not writable.*")
+        return th.from_numpy(array)
+
+
+@dataclass(eq=False)
+class SharedOfflineTensors:
+    """Torch views of one ``OfflineData``'s arrays (plus derived arrays computed once)."""
+
+    data_ref: weakref.ref
+    observations: th.Tensor
+    actions: th.Tensor
+    next_observations: th.Tensor
+    rewards: th.Tensor
+    dones: th.Tensor
+    _returns_to_go: dict[float, th.Tensor] = field(default_factory=dict)
+    _next_actions: tuple[th.Tensor, th.Tensor] | None = None
+
+    @property
+    def n_transitions(self) -> int:
+        return self.observations.shape[0]
+
+    @property
+    def data(self) -> OfflineData:
+        data = self.data_ref()
+        assert data is not None, "the OfflineData these tensors view was freed"
+        return data
+
+    def returns_to_go(self, gamma: float) -> th.Tensor:
+        """``(n, 1)`` view of ``data.returns_to_go(gamma)``."""
+        if gamma not in self._returns_to_go:
+            self._returns_to_go[gamma] = _view(self.data.returns_to_go(gamma)).view(-1, 1)
+        return self._returns_to_go[gamma]
+
+    def next_actions(self) -> tuple[th.Tensor, th.Tensor]:
+        """``(next_actions (n, act_dim), mask (n, 1))``: the action logged at ``s_{k+1}`` (ReBRAC).
+
+        The last transition of an episode has no logged next action: its row repeats
+        ``a_k`` and its mask is 0.
+        """
+        if self._next_actions is None:
+            ids = self.data.episode_ids
+            has_next = np.zeros(len(ids), dtype=np.float32)
+            has_next[:-1] = ids[1:] == ids[:-1]
+            acts = self.actions.numpy()
+            nxt = acts.copy()
+            nxt[:-1][has_next[:-1] == 1.0] = acts[1:][has_next[:-1] == 1.0]
+            self._next_actions = (th.from_numpy(nxt), th.from_numpy(has_next).view(-1, 1))
+        return self._next_actions
+
+
+_SHARED: weakref.WeakKeyDictionary[OfflineData, SharedOfflineTensors] = weakref.WeakKeyDictionary()
+
+
+def shared_offline_tensors(data: OfflineData) -> SharedOfflineTensors:
+    """The (cached) torch views of ``data``; every caller gets the same object.
+
+    Actions are rescaled to [-1, 1] (SB3's buffer convention); for the usual
+    ``[-1, 1]`` action spaces this is the data's own array, otherwise one rescaled
+    copy is made per dataset (not per model).
+    """
+    shared = _SHARED.get(data)
+    if shared is not None:
+        return shared
+    low = data.action_space.low.astype(np.float32)
+    high = data.action_space.high.astype(np.float32)
+    if np.all(low == -1.0) and np.all(high == 1.0):
+        actions = _view(data.actions)
+    else:
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+            raise DatasetError(
+                f"Dataset '{data.dataset_id}': the action space is unbounded, SB3 off-policy models need a "
+                "bounded Box. Fix: wrap the env in gymnasium.wrappers.ClipAction / RescaleAction."
+            )
+        actions = th.from_numpy((2.0 * (data.actions - low) / (high - low) - 1.0).astype(np.float32))
+    shared = SharedOfflineTensors(
+        data_ref=weakref.ref(data),
+        observations=_view(data.observations),
+        actions=actions,
+        next_observations=_view(data.next_observations),
+        rewards=_view(data.rewards).view(-1, 1),
+        dones=_view(data.terminations).view(-1, 1),
+    )
+    _SHARED[data] = shared
+    return shared
+
+
+def check_spaces(data: OfflineData, observation_space: spaces.Space, action_space: spaces.Space) -> None:
+    """One clear error if a model's spaces do not match the dataset's."""
+    if not isinstance(observation_space, spaces.Box) or observation_space.shape != data.observation_space.shape:
+        raise DatasetError(
+            f"Dataset '{data.dataset_id}' has observations of shape {data.observation_space.shape} but the "
+            f"model's observation space is {observation_space}. "
+            "Fix: build the model on data.make_env() (Dict observations flattened) so the spaces match."
+        )
+    if (
+        not isinstance(action_space, spaces.Box)
+        or action_space.shape != data.action_space.shape
+        or not np.allclose(action_space.low, data.action_space.low)
+        or not np.allclose(action_space.high, data.action_space.high)
+    ):
+        raise DatasetError(
+            f"Dataset '{data.dataset_id}' has action space {data.action_space} but the model's action space "
+            f"is {action_space}. Fix: build the model on data.make_env() so the spaces match."
+        )
+
+
+def _float32_space(space: spaces.Space) -> spaces.Space:
+    if isinstance(space, spaces.Box) and space.dtype != np.float32:
+        return spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32)
+    return space
+
+
+class OfflineReplayBuffer(ReplayBuffer):
+    """SB3 ``ReplayBuffer`` for online transitions + a shared read-only offline dataset.
+
+    Drop-in for ``replay_buffer_class`` of any SB3 off-policy algorithm; observations
+    are stored as float32. Attach the data with ``attach(data)``; choose the mode with
+    ``sampling`` (see the module docstring) and ``online_fraction``.
+
+    :param sampling: ``"union"``, ``"mixed"`` or ``"online"``
+    :param online_fraction: share of online rows per batch in ``"mixed"`` mode
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        sampling: str = "union",
+        online_fraction: float = 0.5,
+    ) -> None:
+        if optimize_memory_usage:
+            raise ValueError(
+                "OfflineReplayBuffer does not support optimize_memory_usage=True. Fix: leave it False."
+            )
+        super().__init__(
+            buffer_size,
+            _float32_space(observation_space),
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            optimize_memory_usage=False,
+            handle_timeout_termination=handle_timeout_termination,
+        )
+        self.set_sampling(sampling, online_fraction)
+        self.offline: SharedOfflineTensors | None = None
+
+    # ------------------------------------------------------------------ configuration
+    def set_sampling(self, sampling: str, online_fraction: float = 0.5) -> None:
+        if sampling not in SAMPLING_MODES:
+            raise ValueError(f"Unknown sampling mode '{sampling}'. Valid modes: {', '.join(SAMPLING_MODES)}.")
+        if not 0.0 <= online_fraction <= 1.0:
+            raise ValueError(f"online_fraction must lie in [0, 1], got {online_fraction}")
+        self.sampling = sampling
+        self.online_fraction = float(online_fraction)
+
+    def attach(self, data: OfflineData) -> None:
+        """Reference ``data`` (no copy) as the offline part of this buffer."""
+        check_spaces(data, self.observation_space, self.action_space)
+        self.offline = shared_offline_tensors(data)
+
+    @property
+    def offline_data(self) -> OfflineData | None:
+        return None if self.offline is None else self.offline.data
+
+    @property
+    def online_size(self) -> int:
+        """Number of online transitions stored (all envs)."""
+        return (self.buffer_size if self.full else self.pos) * self.n_envs
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["offline"] = None  # the offline data is never pickled
+        return state
+
+    # ------------------------------------------------------------------ sampling
+    def sample(  # type: ignore[override]
+        self,
+        batch_size: int,
+        env: VecNormalize | None = None,
+        returns_to_go_gamma: float | None = None,
+        next_actions: bool = False,
+    ) -> OfflineReplaySamples:
+        """A batch in the buffer's ``sampling`` mode (see the class docstring).
+
+        :param returns_to_go_gamma: also return the offline Monte-Carlo returns-to-go
+        :param next_actions: also return the logged next actions and their mask
+        """
+        if env is not None:
+            raise ValueError(
+                "OfflineReplayBuffer cannot normalise with VecNormalize (the offline data is raw). "
+                "Fix: drop VecNormalize and use the model's normalize_observations=True."
+            )
+        extras = dict(returns_to_go_gamma=returns_to_go_gamma, next_actions=next_actions)
+        n_online = self.online_size
+        if self.sampling == "online" or (self.offline is None and n_online > 0):
+            if n_online == 0:
+                raise ValueError("The replay buffer holds no online transitions yet; nothing to sample.")
+            return self.sample_online(batch_size, **extras)
+        if self.offline is None:
+            raise ValueError(
+                "The replay buffer has no offline data attached and no online transitions. "
+                "Fix: call model.set_offline_data(data) (again after load())."
+            )
+        if n_online == 0:
+            return self.sample_offline(batch_size, **extras)
+        if self.sampling == "mixed":
+            k_online = round(batch_size * self.online_fraction)
+        else:  # union: each row is online with probability n_online / (n_offline + n_online)
+            k_online = int(np.random.binomial(batch_size, n_online / (n_online + self.offline.n_transitions)))
+        if k_online == 0:
+            return self.sample_offline(batch_size, **extras)
+        if k_online == batch_size:
+            return self.sample_online(batch_size, **extras)
+        return concat_samples(
+            self.sample_offline(batch_size - k_online, **extras), self.sample_online(k_online, **extras)
+        )
+
+    def sample_offline(
+        self, batch_size: int, returns_to_go_gamma: float | None = None, next_actions: bool = False
+    ) -> OfflineReplaySamples:
+        """``batch_size`` offline transitions drawn uniformly (one index op per array)."""
+        off = self.offline
+        assert off is not None, "no offline data attached"
+        idx = th.randint(off.n_transitions, (batch_size,))
+        rtg = nxt = mask = None
+        if returns_to_go_gamma is not None:
+            rtg = off.returns_to_go(returns_to_go_gamma).index_select(0, idx)
+        if next_actions:
+            all_next, all_mask = off.next_actions()
+            nxt, mask = all_next.index_select(0, idx), all_mask.index_select(0, idx)
+        return OfflineReplaySamples(
+            off.observations.index_select(0, idx),
+            off.actions.index_select(0, idx),
+            off.next_observations.index_select(0, idx),
+            off.dones.index_select(0, idx),
+            off.rewards.index_select(0, idx),
+            None,
+            rtg,
+            nxt,
+            mask,
+        )
+
+    def sample_online(
+        self, batch_size: int, returns_to_go_gamma: float | None = None, next_actions: bool = False
+    ) -> OfflineReplaySamples:
+        """``batch_size`` of the model's own transitions drawn uniformly."""
+        upper = self.buffer_size if self.full else self.pos
+        rows = np.random.randint(0, upper, size=batch_size)
+        envs = np.random.randint(0, self.n_envs, size=batch_size)
+        dones = self.dones[rows, envs]
+        if self.handle_timeout_termination:
+            dones = dones * (1.0 - self.timeouts[rows, envs])
+        rtg = nxt = mask = None
+        if returns_to_go_gamma is not None:  # no Monte-Carlo return for online rows: no bound
+            rtg = th.full((batch_size, 1), -float("inf"))
+        if next_actions:
+            nrows = (rows + 1) % self.buffer_size
+            valid = (1.0 - self.dones[rows, envs]) * (1.0 - self.timeouts[rows, envs]) * (nrows != self.pos)
+            nxt = th.from_numpy(self.actions[nrows, envs].astype(np.float32))
+            mask = th.from_numpy(valid.astype(np.float32).reshape(-1, 1))
+        return OfflineReplaySamples(
+            th.from_numpy(self.observations[rows, envs]),
+            th.from_numpy(self.actions[rows, envs].astype(np.float32, copy=False)),
+            th.from_numpy(self.next_observations[rows, envs]),
+            th.from_numpy(dones.astype(np.float32).reshape(-1, 1)),
+            th.from_numpy(self.rewards[rows, envs].reshape(-1, 1)),
+            None,
+            rtg,
+            nxt,
+            mask,
+        )
+
+
+def concat_samples(a: OfflineReplaySamples, b: OfflineReplaySamples) -> OfflineReplaySamples:
+    """Row-wise concatenation of two batches with the same fields."""
+    return OfflineReplaySamples(*(None if x is None else th.cat([x, y]) for x, y in zip(a, b, strict=True)))

@@ -1,0 +1,104 @@
+"""Cal-QL (Nakamoto et al., 2023): CQL whose penalty never pushes Q of policy actions
+below the Monte-Carlo return of the data, so pretrained values stay calibrated."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import torch as th
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+
+from sb3_active.offline.buffers import OfflineReplaySamples
+from sb3_active.offline.cql import CQL
+from sb3_active.offline.losses import calql_lower_bound
+from sb3_active.offline.policies import OfflineSACPolicy
+
+
+class CalQL(CQL):
+    """Cal-QL: CQL with ``Q(s, a_pi)`` replaced by ``max(Q(s, a_pi), G(s))`` inside the
+    conservative log-sum-exp, ``G`` the discounted return-to-go of the logged episode
+    (``OfflineData.returns_to_go(gamma)``).
+
+    The bound is applied where the data has a return-to-go: every pretraining batch
+    and the offline half of the fine-tuning batches; online transitions carry no
+    Monte-Carlo return and are not bounded. Fine-tuning mixes offline and online
+    transitions 50/50 (``offline_sampling="mixed"``). Other defaults: as ``CQL``
+    (d3rlpy 2.x's ``CalQLConfig`` inherits ``CQLConfig``).
+    """
+
+    _needs_returns_to_go: ClassVar[bool] = True
+
+    def __init__(
+        self,
+        policy: str | type[OfflineSACPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        actor_learning_rate: float | Schedule | None = 1e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 0,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        ent_coef: str | float = "auto",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
+        conservative_weight: float = 5.0,
+        n_action_samples: int = 10,
+        alpha_threshold: float = 10.0,
+        alpha_learning_rate: float = 1e-4,
+        initial_alpha: float = 1.0,
+        normalize_observations: bool = False,
+        offline_sampling: str = "mixed",
+        online_fraction: float = 0.5,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            actor_learning_rate=actor_learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            conservative_weight=conservative_weight,
+            n_action_samples=n_action_samples,
+            alpha_threshold=alpha_threshold,
+            alpha_learning_rate=alpha_learning_rate,
+            initial_alpha=initial_alpha,
+            normalize_observations=normalize_observations,
+            offline_sampling=offline_sampling,
+            online_fraction=online_fraction,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=_init_setup_model,
+        )
+
+    def _bound_policy_values(self, q_pi: th.Tensor, batch: OfflineReplaySamples) -> th.Tensor:
+        assert batch.returns_to_go is not None
+        return calql_lower_bound(q_pi, batch.returns_to_go)

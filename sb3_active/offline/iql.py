@@ -1,0 +1,172 @@
+"""IQL (Kostrikov et al., 2021): in-sample Q-learning through an expectile value
+function, and advantage-weighted regression for the policy."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from torch import nn
+
+from sb3_active.offline.buffers import OfflineReplaySamples
+from sb3_active.offline.common import OfflineAlgorithm
+from sb3_active.offline.losses import awr_weights, expectile_loss, td_loss
+from sb3_active.offline.networks import EnsembleCritic, GaussianActor, gaussian_log_prob, polyak_lerp
+from sb3_active.offline.policies import IQLPolicy
+
+
+class IQL(OfflineAlgorithm, OffPolicyAlgorithm):
+    """Implicit Q-Learning.
+
+    * ``V``: expectile regression ``E[|tau - 1(u < 0)| u^2]``, ``u = min_i Q'_i(s, a) - V(s)``;
+    * ``Q``: ``sum_i E[(Q_i(s, a) - r - gamma (1 - d) V(s'))^2]`` (no action is ever queried
+      outside the data);
+    * policy: ``-E[min(exp(beta (min_i Q'_i(s, a) - V(s))), max_weight) log pi(a|s)]``.
+
+    Q and V share one optimizer, the three losses are back-propagated together (their
+    parameters are disjoint; the actor's weights use ``V`` before this step's update).
+    Defaults (d3rlpy 2.x): lr 3e-4, batch 256, ``expectile`` 0.7, ``beta`` 3,
+    ``max_weight`` 100, Gaussian policy with ``log_std`` in [-5, 2]. Fine-tuning keeps the
+    offline data (``offline_sampling="union"``); online actions are sampled from the policy.
+
+    :param expectile: ``tau`` of the expectile loss
+    :param beta: inverse temperature of the advantage weights
+    :param max_weight: clip of the advantage weights
+    Other parameters: as SB3's ``SAC`` / ``TD3BC``.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": IQLPolicy}
+    policy: IQLPolicy
+    actor: GaussianActor
+    critic: EnsembleCritic
+    critic_target: EnsembleCritic
+    value_net: nn.Sequential
+
+    def __init__(
+        self,
+        policy: str | type[IQLPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        actor_learning_rate: float | Schedule | None = None,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 0,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        expectile: float = 0.7,
+        beta: float = 3.0,
+        max_weight: float = 100.0,
+        normalize_observations: bool = False,
+        offline_sampling: str = "union",
+        online_fraction: float = 0.5,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size,
+            learning_starts,
+            batch_size,
+            tau,
+            gamma,
+            train_freq,
+            gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            supported_action_spaces=(spaces.Box,),
+            support_multi_env=True,
+        )
+        if not 0.0 < expectile < 1.0:
+            raise ValueError(f"expectile must lie in (0, 1), got {expectile}")
+        self.expectile = expectile
+        self.beta = beta
+        self.max_weight = max_weight
+        self._init_offline(offline_sampling, online_fraction, normalize_observations, actor_learning_rate)
+        if _init_setup_model:
+            self._setup_model()
+
+    def _create_aliases(self) -> None:
+        self.actor = self.policy.actor
+        self.critic = self.policy.critic
+        self.critic_target = self.policy.critic_target
+        self.value_net = self.policy.value_net
+
+    def _setup_polyak(self) -> None:
+        self._polyak_pairs = (list(self.critic.parameters()), list(self.critic_target.parameters()))
+
+    def _optimizer_schedules(self) -> list[tuple[th.optim.Optimizer, Schedule]]:
+        return [(self.critic.optimizer, self.lr_schedule), (self.actor.optimizer, self._actor_schedule())]
+
+    def _gradient_step(self, batch: OfflineReplaySamples) -> dict[str, th.Tensor]:
+        self._n_updates += 1
+        obs, actions = batch.observations, batch.actions
+        with th.no_grad():
+            q_target = self.critic_target.q_values(obs, actions).amin(dim=0)  # (B, 1)
+            target = batch.rewards + self.gamma * (1.0 - batch.dones) * self.value_net(batch.next_observations)
+        critic_loss = td_loss(self.critic.q_values(obs, actions), target)
+        v = self.value_net(obs)
+        value_loss = expectile_loss(q_target - v, self.expectile)
+        weights = awr_weights(q_target - v.detach(), self.beta, self.max_weight).squeeze(-1)
+        mean, log_std = self.actor.dist_params(obs)
+        actor_loss = -(weights * gaussian_log_prob(mean, log_std, actions)).mean()
+
+        self.critic.optimizer.zero_grad(set_to_none=True)
+        self.actor.optimizer.zero_grad(set_to_none=True)
+        (critic_loss + value_loss + actor_loss).backward()
+        self.critic.optimizer.step()
+        self.actor.optimizer.step()
+        polyak_lerp(*self._polyak_pairs, self.tau)
+        return {
+            "critic_loss": critic_loss.detach(),
+            "value_loss": value_loss.detach(),
+            "actor_loss": actor_loss.detach(),
+        }
+
+    def learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "IQL",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> IQL:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "actor", "critic", "critic_target", "value_net"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "actor.optimizer", "critic.optimizer"], []
