@@ -228,11 +228,22 @@ class ActiveO2O:
 
     @staticmethod
     def _save_factories(run_dir: Path, env_factory: EnvFactory, eval_factory: EnvFactory) -> None:
+        import io
+
         import cloudpickle
 
+        from sb3_active.data import OfflineData
+
+        class FactoryPickler(cloudpickle.Pickler):
+            def reducer_override(self, obj: Any) -> Any:
+                if isinstance(obj, OfflineData):
+                    raise TypeError("an env factory holds an OfflineData (a run dir never stores datasets)")
+                return super().reducer_override(obj)
+
         run_dir.mkdir(parents=True, exist_ok=True)
+        buffer = io.BytesIO()
         try:
-            payload = cloudpickle.dumps((env_factory, eval_factory))
+            FactoryPickler(buffer).dump((env_factory, eval_factory))
         except Exception as exc:  # noqa: BLE001 - any pickling failure means: pass env= to load()
             warnings.warn(
                 f"the env factories cannot be pickled ({exc}); ActiveO2O.load({str(run_dir)!r}) will need env= "
@@ -241,7 +252,7 @@ class ActiveO2O:
             )
             return
         tmp = run_dir / f".env_factories.pkl.tmp-{os.getpid()}"
-        tmp.write_bytes(payload)
+        tmp.write_bytes(buffer.getvalue())
         os.replace(tmp, run_dir / "env_factories.pkl")
 
     def _setup(

@@ -182,25 +182,32 @@ def test_stochastic_starts_live_equals_replay(tmp_path):
     """Stochastic starts and stochastic evaluation actions: the seeds still make live == replay."""
     kwargs = {"train_steps": TRAIN, "eval_steps": 2 * EVAL, "seed": 3, "fixed_reset_seed": None,
               "deterministic": False}
-    bank = record_curve_bank(make_models(2), pendulum, n_iterations=3, **kwargs)
+    bank = record_curve_bank(make_models(2), pendulum, n_iterations=3, true_eval_episodes=3, **kwargs)
+    assert bank.true_values.shape == bank.values.shape == (2, 4)
     selector = ActiveO2O(make_models(2), env=pendulum, rule="fta", run_dir=tmp_path, **kwargs)
     selector.learn(budget=3 * (TRAIN + 2 * EVAL))
     outcome = replay("fta", bank, seed=3)
     assert [h["lineage"] for h in selector.history] == outcome.choices
     assert [h["value"] for h in selector.history] == [bank.values[h["lineage"], h["iteration"]]
                                                       for h in selector.history]
-    assert selector.best["value"] == outcome.value
+    assert selector.best["value"] == outcome.estimate  # outcome.value is the bank's true value
+    assert (selector.best["lineage"], selector.best["iteration"]) == outcome.returned
     assert all(h["eval_episodes"] == 2 for h in selector.history)
 
 
 def test_eval_episodes_charges_what_it_takes(tmp_path):
     selector = ActiveO2O(make_models(1), env=pendulum, rule="fts", train_steps=TRAIN, eval_episodes=2,
-                         run_dir=tmp_path, seed=0, pseudo_value=-1000.0)
+                         run_dir=tmp_path, seed=0, pseudo_value=-1000.0, keep_policies=True)
     # the budget plans for 2 episodes x 50 steps (the eval env's time limit) per evaluation
     selector.learn(budget=2 * (TRAIN + 100) + 30)
     assert len(selector.history) == 2
     assert selector.ledger.total("eval") == 2 * 100 == sum(h["eval_transitions"] for h in selector.history)
     assert selector.ledger.remaining == 30
+    # keep_policies: every policy stays loadable, not only the best and the newest
+    kept = sorted(p.name for p in (tmp_path / "policies" / "0_sac").iterdir())
+    assert kept == ["it1.zip", "it2.zip"]
+    first = selector.manager.load_policy(0, 1)
+    assert first.num_timesteps == TRAIN
 
 
 def test_record_lineage_values_do_not_depend_on_evaluating_the_pretrained_policy():
