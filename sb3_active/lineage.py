@@ -37,6 +37,7 @@ import json
 import os
 import random
 import re
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -318,6 +319,13 @@ def check_model(model: Any, name: str, train_steps: int, env: gym.Env) -> None:
             f"lineage '{name}': learning_starts={model.learning_starts} but an iteration has train_steps="
             f"{train_steps}, so the first iteration would take random actions and never train "
             f"(π¹ would be π⁰). Fix: set model.learning_starts = 0 for a pretrained model, or raise train_steps."
+        )
+    if model.learning_starts > model.num_timesteps:
+        warnings.warn(
+            f"lineage '{name}': learning_starts={model.learning_starts}, so its first "
+            f"{model.learning_starts - model.num_timesteps} online transitions take uniformly random actions "
+            "(SB3's warm-up). For a pretrained model set learning_starts=0.",
+            stacklevel=3,
         )
     if getattr(model, "_vec_normalize_env", None) is not None:
         raise LineageError(f"lineage '{name}' uses VecNormalize, which ActiveO2O does not support.")

@@ -218,3 +218,15 @@ def test_record_lineage_values_do_not_depend_on_evaluating_the_pretrained_policy
     np.testing.assert_array_equal(a.values[1:], b.values[1:])
     assert np.asarray(a).shape == (3,)
     assert a.train_transitions == 2 * TRAIN and a.eval_transitions == 3 * EVAL
+
+
+def test_sb3_contrib_tqc_and_learning_starts_warning(tmp_path):
+    from sb3_contrib import TQC
+
+    tqc = TQC("MlpPolicy", pendulum(), policy_kwargs={"net_arch": [16, 16], "n_critics": 2}, learning_starts=20,
+              batch_size=32, buffer_size=500, seed=0)
+    with pytest.warns(UserWarning, match="first 20 online transitions take uniformly random actions"):
+        selector = ActiveO2O({"tqc": tqc}, env=pendulum, rule="fts", train_steps=TRAIN, eval_steps=EVAL,
+                             run_dir=tmp_path, pseudo_value=-1000.0)
+    model = selector.learn(budget=2 * (TRAIN + EVAL))
+    assert isinstance(model, TQC) and [h["iteration"] for h in selector.history] == [1, 2]
