@@ -85,6 +85,14 @@ def build_parser() -> argparse.ArgumentParser:
     from sb3_active import __version__
 
     parser.add_argument("--version", action="version", version=f"sb3-active {__version__}")
+    parser.add_argument(
+        "--torch-threads",
+        type=int,
+        default=1,
+        metavar="N",
+        help="torch CPU threads of this process (default 1: small RL networks run fastest on one thread, "
+        "and many times slower when threads compete for shared cores); every parallel job uses 1",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser(
@@ -297,6 +305,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 2
+    if args.command in ("run", "pretrain", "select", "bank", "collect"):
+        if args.torch_threads < 1:
+            parser.error(f"--torch-threads must be >= 1, got {args.torch_threads}")
+        import torch
+
+        torch.set_num_threads(args.torch_threads)
     from sb3_active.zoo import ConfigError
 
     user_errors: tuple[type[BaseException], ...] = (ConfigError, FileNotFoundError)

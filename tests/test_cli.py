@@ -137,5 +137,6 @@ def test_every_command_has_complete_help(capsys):
     with pytest.raises(SystemExit):
         parser.parse_args(["run", "--help"])
     run_help = capsys.readouterr().out
+    assert "--torch-threads" in top
     for option in ("--backend", "--workers", "--ray-address", "--run-dir", "--seed", "--behavior-policy", "-n NAME"):
         assert option in run_help
