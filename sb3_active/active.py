@@ -63,13 +63,17 @@ __all__ = ["ActiveO2O", "LineageError", "RunDirError", "record_curve_bank", "rec
 EnvLike = str | EnvSpec | EnvFactory
 
 
-def _build_rule(rule: str | SelectionRule, window: int | None, rule_kwargs: Mapping[str, Any] | None) -> SelectionRule:
+def _build_rule(
+    rule: str | SelectionRule, window: int | None, rule_kwargs: Mapping[str, Any] | None
+) -> SelectionRule:
     params = dict(rule_kwargs or {})
     if window is not None:
         params["window"] = window
     if isinstance(rule, SelectionRule):
         if params:
-            raise LineageError("pass the rule's parameters either in the rule instance or as window=/rule_kwargs=, not both.")
+            raise LineageError(
+                "pass the rule's parameters either in the rule instance or as window=/rule_kwargs=, not both."
+            )
         return rule
     return make_rule(rule, **params)
 
@@ -159,7 +163,9 @@ class ActiveO2O:
             "pseudo_value_episodes": int(pseudo_value_episodes),
             "fixed_reset_seed": fixed_reset_seed,
             "env_id": env_id,
-            "offline_datasets": [None if d is None else str(getattr(d, "dataset_id", "<in-memory>")) for d in offline],
+            "offline_datasets": [
+                None if d is None else str(getattr(d, "dataset_id", "<in-memory>")) for d in offline
+            ],
             "keep_policies": bool(keep_policies),
             "journal_every": int(journal_every),
             "tensorboard_log": None if tensorboard_log is None else os.fspath(tensorboard_log),
@@ -173,30 +179,56 @@ class ActiveO2O:
             diffs = config_differences(saved_config, config)
             if diffs:
                 raise RunDirError(
-                    f"run_dir '{run_dir}' holds another run: " + "; ".join(diffs) + ". Fix: use a new run_dir, "
+                    f"run_dir '{run_dir}' holds another run: "
+                    + "; ".join(diffs)
+                    + ". Fix: use a new run_dir, "
                     "or ActiveO2O.load(run_dir) to resume that run."
                 )
             config["budget"] = saved_config.get("budget")
         resuming = (run_dir / "state.json").exists()
         if resuming:
             state = json.loads((run_dir / "state.json").read_text())
-            lineages = restore_lineages(run_dir, state["lineages"], config["classes"], env_factory, eval_factory,
-                                        protocol, int(seed), offline, int(log_interval))
+            lineages = restore_lineages(
+                run_dir,
+                state["lineages"],
+                config["classes"],
+                env_factory,
+                eval_factory,
+                protocol,
+                int(seed),
+                offline,
+                int(log_interval),
+            )
         else:
             lineages = [
-                Lineage(m, i, names[i], env_factory, eval_factory, protocol, int(seed), offline_data=offline[i],
-                        log_interval=int(log_interval))
+                Lineage(
+                    m,
+                    i,
+                    names[i],
+                    env_factory,
+                    eval_factory,
+                    protocol,
+                    int(seed),
+                    offline_data=offline[i],
+                    log_interval=int(log_interval),
+                )
                 for i, m in enumerate(items)
             ]
             self._save_factories(run_dir, env_factory, eval_factory)
-        self._setup(run_dir, config, lineages, selection_rule, pseudo_value, callbacks, tensorboard_log, verbose)
+        self._setup(
+            run_dir, config, lineages, selection_rule, pseudo_value, callbacks, tensorboard_log, verbose
+        )
         if resuming:
             self.manager.resume_from_disk(charge_lost=charge_lost)
 
     # ------------------------------------------------------------------------------------- building
     @staticmethod
     def _check_inputs(
-        names: list[str], items: list[Any], train_steps: int, env_factory: EnvFactory, eval_factory: EnvFactory,
+        names: list[str],
+        items: list[Any],
+        train_steps: int,
+        env_factory: EnvFactory,
+        eval_factory: EnvFactory,
         protocol: EvaluationProtocol,
     ) -> str | None:
         probe = _make_checked(env_factory, "env")
@@ -335,8 +367,17 @@ class ActiveO2O:
         rule = make_rule(config["rule"]["name"], **config["rule"]["params"])
         if keep_policies is not None:
             config["keep_policies"] = bool(keep_policies)
-        lineages = restore_lineages(run_dir, state["lineages"], config["classes"], env_factory, eval_factory, protocol,
-                                    config["seed"], data, config["log_interval"])
+        lineages = restore_lineages(
+            run_dir,
+            state["lineages"],
+            config["classes"],
+            env_factory,
+            eval_factory,
+            protocol,
+            config["seed"],
+            data,
+            config["log_interval"],
+        )
         self = cls.__new__(cls)
         tb = tensorboard_log if tensorboard_log is not None else config.get("tensorboard_log")
         self._setup(run_dir, config, lineages, rule, config["pseudo_value"], callbacks, tb, verbose)

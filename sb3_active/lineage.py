@@ -106,7 +106,9 @@ def capture_rng(action_space: gym.Space | None = None) -> dict[str, Any]:
         "action_space": None,
     }
     if th.cuda.is_available() and th.cuda.is_initialized():
-        state["cuda"] = [base64.b64encode(s.numpy().tobytes()).decode("ascii") for s in th.cuda.get_rng_state_all()]
+        state["cuda"] = [
+            base64.b64encode(s.numpy().tobytes()).decode("ascii") for s in th.cuda.get_rng_state_all()
+        ]
     if action_space is not None:
         state["action_space"] = _jsonable(action_space.np_random.bit_generator.state)
     return state
@@ -224,7 +226,9 @@ def resolve_env_factories(
             )
         if callable(value):
             return value
-        raise LineageError(f"{what} must be an env id, an EnvSpec or a zero-argument env factory, got {value!r}.")
+        raise LineageError(
+            f"{what} must be an env id, an EnvSpec or a zero-argument env factory, got {value!r}."
+        )
 
     if env is None:
         data = [offline_data_of(m) for m in models]
@@ -270,7 +274,9 @@ def _make_checked(factory: EnvFactory, what: str) -> gym.Env:
 
 
 # ------------------------------------------------------------------------------------------------- checks
-def lineage_names(models: Sequence[BaseAlgorithm] | Mapping[str, BaseAlgorithm]) -> tuple[list[str], list[Any]]:
+def lineage_names(
+    models: Sequence[BaseAlgorithm] | Mapping[str, BaseAlgorithm],
+) -> tuple[list[str], list[Any]]:
     """``(names, models)`` from a list (names ``"<i>_<algo>"``) or a dict name -> model."""
     if isinstance(models, Mapping):
         names, items = [str(k) for k in models], list(models.values())
@@ -278,7 +284,9 @@ def lineage_names(models: Sequence[BaseAlgorithm] | Mapping[str, BaseAlgorithm])
         items = list(models)
         names = [f"{i}_{type(m).__name__.lower()}" for i, m in enumerate(items)]
     if not items:
-        raise LineageError("models is empty; give at least one SB3 off-policy model (a list or a dict name -> model).")
+        raise LineageError(
+            "models is empty; give at least one SB3 off-policy model (a list or a dict name -> model)."
+        )
     if len(set(names)) != len(names):
         raise LineageError(f"lineage names must be unique, got {names}.")
     return names, items
@@ -346,7 +354,9 @@ class EvaluationProtocol:
     deterministic: bool = True
 
     def __post_init__(self) -> None:
-        if self.eval_episodes is not None and (int(self.eval_episodes) != self.eval_episodes or self.eval_episodes < 1):
+        if self.eval_episodes is not None and (
+            int(self.eval_episodes) != self.eval_episodes or self.eval_episodes < 1
+        ):
             raise LineageError(f"eval_episodes must be an integer >= 1 or None, got {self.eval_episodes!r}.")
         if self.eval_episodes is None and (int(self.eval_steps) != self.eval_steps or self.eval_steps < 1):
             raise LineageError(f"eval_steps must be an integer >= 1, got {self.eval_steps!r}.")
@@ -473,7 +483,9 @@ def load_buffer_rows(buffer: Any, path: Path) -> None:
                 continue
             name, _, sub = key.partition("//")
             if name not in arrays:
-                raise LineageError(f"{path}: the replay buffer has no array '{name}'; it was saved by another buffer.")
+                raise LineageError(
+                    f"{path}: the replay buffer has no array '{name}'; it was saved by another buffer."
+                )
             target = arrays[name][sub] if sub else arrays[name]
             target[rows] = payload[key]
         scalars = json.loads(payload["__scalars__"].tobytes().decode())
@@ -591,7 +603,9 @@ class Lineage:
         self._true_eval_env: gym.Env | None = None
 
     # -------------------------------------------------------------------------------- one iteration
-    def fine_tune(self, train_steps: int, ledger: BudgetLedger, callbacks: Sequence[BaseCallback] = ()) -> int:
+    def fine_tune(
+        self, train_steps: int, ledger: BudgetLedger, callbacks: Sequence[BaseCallback] = ()
+    ) -> int:
         """Fine-tune the newest policy on ``train_steps`` transitions charged to ``ledger``.
 
         :return: transitions taken (== ``train_steps``)
@@ -706,8 +720,17 @@ class Lineage:
             model = model_class.load(folder / manifest["model"], env=None, device=device)
             if offline_data is not None:
                 attach_offline_data(model, offline_data)
-        lineage = cls(model, index, manifest["name"], env_factory, eval_env_factory, protocol, seed,
-                      offline_data=offline_data, log_interval=log_interval)
+        lineage = cls(
+            model,
+            index,
+            manifest["name"],
+            env_factory,
+            eval_env_factory,
+            protocol,
+            seed,
+            offline_data=offline_data,
+            log_interval=log_interval,
+        )
         lineage.iteration = t
         lineage.rng_state = json.loads((folder / manifest["rng"]).read_text())["rng"]
         if manifest["buffer_mode"] == "rows":
@@ -718,7 +741,9 @@ class Lineage:
             if offline_data is not None:
                 attach_offline_data(model, offline_data)
         if int(model.num_timesteps) != int(manifest["num_timesteps"]):
-            raise LineageError(f"{folder}: model file and manifest disagree on num_timesteps; the run dir is corrupt.")
+            raise LineageError(
+                f"{folder}: model file and manifest disagree on num_timesteps; the run dir is corrupt."
+            )
         return lineage
 
     def close(self) -> None:
@@ -800,8 +825,9 @@ def record_lineage(
     if tensorboard_log is not None:
         from stable_baselines3.common.logger import configure
 
-        model.set_logger(configure(os.path.join(os.fspath(tensorboard_log), "lineages", lineage.dirname),
-                                   ["tensorboard"]))
+        model.set_logger(
+            configure(os.path.join(os.fspath(tensorboard_log), "lineages", lineage.dirname), ["tensorboard"])
+        )
     eval_cost = protocol.cost_bound(lineage.eval_env)
     ledger = BudgetLedger(int(n_iterations) * (train_steps + eval_cost) + eval_cost, lineage_index + 1)
     values = np.full(int(n_iterations) + 1, np.nan)
@@ -861,9 +887,19 @@ def record_curve_bank(
         pseudo_value = measure_pseudo_value(eval_factory, pseudo_value_episodes, seed)
     curves = [
         record_lineage(
-            m, env_factory, eval_factory, n_iterations=n_iterations, train_steps=train_steps, eval_steps=eval_steps,
-            eval_episodes=eval_episodes, deterministic=deterministic, seed=seed, lineage_index=i, name=names[i],
-            true_eval_episodes=true_eval_episodes, tensorboard_log=tensorboard_log,
+            m,
+            env_factory,
+            eval_factory,
+            n_iterations=n_iterations,
+            train_steps=train_steps,
+            eval_steps=eval_steps,
+            eval_episodes=eval_episodes,
+            deterministic=deterministic,
+            seed=seed,
+            lineage_index=i,
+            name=names[i],
+            true_eval_episodes=true_eval_episodes,
+            tensorboard_log=tensorboard_log,
         )
         for i, m in enumerate(items)
     ]
@@ -889,9 +925,11 @@ def record_curve_bank(
         env_id=env_id,
         dataset_id=dataset_id,
         seeds=[seed] * len(curves),
-        metadata={"recorded_by": "sb3_active.lineage.record_curve_bank", "deterministic": deterministic,
-                  "fixed_reset_seed": fixed_reset_seed, **eval_cost_note,
-                  "pseudo_value_measured": measured},
+        metadata={
+            "recorded_by": "sb3_active.lineage.record_curve_bank",
+            "deterministic": deterministic,
+            "fixed_reset_seed": fixed_reset_seed,
+            **eval_cost_note,
+            "pseudo_value_measured": measured,
+        },
     )
-
-

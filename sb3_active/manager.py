@@ -227,7 +227,9 @@ class ActiveSelectionManager:
     def plan(self, budget: int) -> int:
         """Check ``budget`` for the rule and the lineages before anything is spent; return N."""
         try:
-            n_iterations = check_budget(self.rule, len(self.lineages), budget, self.train_steps, self.eval_cost)
+            n_iterations = check_budget(
+                self.rule, len(self.lineages), budget, self.train_steps, self.eval_cost
+            )
         except ValueError as exc:
             raise LineageError(str(exc)) from None
         if self.ledger is not None and budget != self.ledger.budget:
@@ -332,9 +334,18 @@ class ActiveSelectionManager:
         if (best[1], best[2]) == (i, iteration):  # found just now: save it before the commit names it
             self._snapshot_best(i, iteration, float(best[0]))
         if self.keep_policies and fine_tunes:
-            _link_or_copy(self._model_file(i, iteration), self.run_dir / "policies" / lineage.dirname / f"it{iteration}.zip")
-        record["timing"] = {"select_s": t_select, "train_s": t1 - t0 - journal_time, "eval_s": t2 - t1,
-                            "journal_s": journal_time, "persist_s": 0.0, "log_s": 0.0}
+            _link_or_copy(
+                self._model_file(i, iteration),
+                self.run_dir / "policies" / lineage.dirname / f"it{iteration}.zip",
+            )
+        record["timing"] = {
+            "select_s": t_select,
+            "train_s": t1 - t0 - journal_time,
+            "eval_s": t2 - t1,
+            "journal_s": journal_time,
+            "persist_s": 0.0,
+            "log_s": 0.0,
+        }
         self.history.append(record)
         self._commit()
         self._journal_close()
@@ -344,8 +355,10 @@ class ActiveSelectionManager:
             callback.on_iteration_end(self, record)
         record["timing"]["log_s"] = time.perf_counter() - t4
         if self.verbose:
-            print(f"[sb3-active] {record['step']:4d} lineage {lineage.name} it {iteration} value {record['value']:.2f} "
-                  f"spent {ledger.spent}/{ledger.budget} best {best[0]:.2f} ({self.names[best[1]]} it {best[2]})")
+            print(
+                f"[sb3-active] {record['step']:4d} lineage {lineage.name} it {iteration} value {record['value']:.2f} "
+                f"spent {ledger.spent}/{ledger.budget} best {best[0]:.2f} ({self.names[best[1]]} it {best[2]})"
+            )
 
     # ------------------------------------------------------------------------------- start / resume
     def _start(self, budget: int, n_iterations: int) -> None:
@@ -358,7 +371,9 @@ class ActiveSelectionManager:
             self.pseudo_value = measure_pseudo_value(
                 self.lineages[0].eval_env_factory, self.pseudo_value_episodes, self.seed
             )
-        self.state = SelectionState(len(self.lineages), n_iterations, float(self.pseudo_value), seed=self.seed)
+        self.state = SelectionState(
+            len(self.lineages), n_iterations, float(self.pseudo_value), seed=self.seed
+        )
         self.ledger = BudgetLedger(budget, len(self.lineages), self.names)
         for i, lineage in enumerate(self.lineages):
             self.manifests[i] = lineage.save(self._lineage_dir(i))
@@ -390,7 +405,9 @@ class ActiveSelectionManager:
                 if charge_lost:
                     self.ledger.charge(entry["lineage"], "lost", lost)
                     if self.rule.fine_tunes:
-                        affordable = self.state.iterations_spent + self.ledger.remaining // self.iteration_cost
+                        affordable = (
+                            self.state.iterations_spent + self.ledger.remaining // self.iteration_cost
+                        )
                         self.state.n_iterations = min(self.state.n_iterations, affordable)
                 self.interruptions.append(entry)
                 self._commit()
@@ -535,8 +552,13 @@ class ActiveSelectionManager:
         from tqdm.auto import tqdm
 
         assert self.ledger is not None
-        bar = tqdm(total=self.ledger.budget, initial=self.ledger.spent, unit="transition", desc="sb3-active",
-                   dynamic_ncols=True)
+        bar = tqdm(
+            total=self.ledger.budget,
+            initial=self.ledger.spent,
+            unit="transition",
+            desc="sb3-active",
+            dynamic_ncols=True,
+        )
         pending = [0]
 
         def listener(lineage: int, kind: str, n: int) -> None:
@@ -559,7 +581,8 @@ class ActiveSelectionManager:
     def policy_file(self, lineage: int, iteration: int) -> Path:
         """The file holding policy π^iteration of ``lineage``, or a clear error if it was not kept."""
         if self.best_record is not None and (self.best_record["lineage"], self.best_record["iteration"]) == (
-            lineage, iteration
+            lineage,
+            iteration,
         ):
             return self.run_dir / "best" / self.best_record["file"]
         manifest = self.manifests[lineage]
@@ -610,7 +633,17 @@ def restore_lineages(
     for i, (manifest, cls_path) in enumerate(zip(manifests, classes)):
         folder = run_dir / "lineages" / manifest["dirname"]
         lineages.append(
-            Lineage.restore(folder, manifest, import_class(cls_path), i, env_factory, eval_env_factory, protocol,
-                            seed, offline_data=offline_data[i], log_interval=log_interval)
+            Lineage.restore(
+                folder,
+                manifest,
+                import_class(cls_path),
+                i,
+                env_factory,
+                eval_env_factory,
+                protocol,
+                seed,
+                offline_data=offline_data[i],
+                log_interval=log_interval,
+            )
         )
     return lineages

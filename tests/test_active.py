@@ -30,8 +30,17 @@ def make_models(k: int = K) -> list:
     models = []
     for i in range(k):
         cls = SAC if i % 2 == 0 else TD3
-        models.append(cls("MlpPolicy", pendulum(), policy_kwargs={"net_arch": [16, 16]}, learning_starts=0,
-                          batch_size=32, buffer_size=2000, seed=10 + i))
+        models.append(
+            cls(
+                "MlpPolicy",
+                pendulum(),
+                policy_kwargs={"net_arch": [16, 16]},
+                learning_starts=0,
+                batch_size=32,
+                buffer_size=2000,
+                seed=10 + i,
+            )
+        )
     return models
 
 
@@ -48,16 +57,28 @@ class ActionRecorder(SelectionCallback):
 
 @pytest.fixture(scope="module")
 def bank() -> CurveBank:
-    return record_curve_bank(make_models(), pendulum, n_iterations=N, train_steps=TRAIN, eval_steps=EVAL, seed=SEED)
+    return record_curve_bank(
+        make_models(), pendulum, n_iterations=N, train_steps=TRAIN, eval_steps=EVAL, seed=SEED
+    )
 
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("live")
     recorder = ActionRecorder()
-    selector = ActiveO2O(make_models(), env=pendulum, rule="active", window=3, train_steps=TRAIN, eval_steps=EVAL,
-                         run_dir=run_dir / "run", tensorboard_log=run_dir / "tb", seed=SEED, callbacks=[recorder],
-                         log_interval=1)
+    selector = ActiveO2O(
+        make_models(),
+        env=pendulum,
+        rule="active",
+        window=3,
+        train_steps=TRAIN,
+        eval_steps=EVAL,
+        run_dir=run_dir / "run",
+        tensorboard_log=run_dir / "tb",
+        seed=SEED,
+        callbacks=[recorder],
+        log_interval=1,
+    )
     best_model = selector.learn(budget=N * (TRAIN + EVAL), progress_bar=True)
     return selector, best_model, recorder, run_dir
 
@@ -112,7 +133,10 @@ def test_best_policy_saved_when_found_loads_with_identical_actions(live):
     state = json.loads((run_dir / "run" / "state.json").read_text())
     assert state["complete"] and state["best"]["file"] == Path(best["path"]).name
     assert not (run_dir / "run" / "inflight.json").exists()
-    assert json.loads((run_dir / "run" / "history.json").read_text())[-1]["value"] == selector.history[-1]["value"]
+    assert (
+        json.loads((run_dir / "run" / "history.json").read_text())[-1]["value"]
+        == selector.history[-1]["value"]
+    )
 
 
 def test_tensorboard_tags_read_back(live):
@@ -138,17 +162,35 @@ def test_tensorboard_tags_read_back(live):
     assert {"selection/forecast", "selection/forecast_scale"} <= set(acc.Tags()["scalars"])
     run = EventAccumulator(str(tb / "manager"))
     run.Reload()
-    assert {"selection/chosen_lineage", "selection/best_value", "budget/spent", "budget/train", "budget/eval",
-            "budget/lost"} <= set(run.Tags()["scalars"])
-    assert [int(e.value) for e in run.Scalars("selection/chosen_lineage")] == [h["lineage"] for h in selector.history]
+    assert {
+        "selection/chosen_lineage",
+        "selection/best_value",
+        "budget/spent",
+        "budget/train",
+        "budget/eval",
+        "budget/lost",
+    } <= set(run.Tags()["scalars"])
+    assert [int(e.value) for e in run.Scalars("selection/chosen_lineage")] == [
+        h["lineage"] for h in selector.history
+    ]
     assert run.Scalars("selection/best_value")[-1].value == pytest.approx(selector.best["value"])
 
 
 def test_history_records(live):
     selector, _, _, _ = live
     for h in selector.history:
-        assert {"lineage", "name", "iteration", "value", "transitions_spent", "forecast", "scale", "chosen_by",
-                "best_value", "timing"} <= set(h)
+        assert {
+            "lineage",
+            "name",
+            "iteration",
+            "value",
+            "transitions_spent",
+            "forecast",
+            "scale",
+            "chosen_by",
+            "best_value",
+            "timing",
+        } <= set(h)
         json.dumps(h, allow_nan=False)
     after_init = selector.history[K:]
     assert after_init and all(h["chosen_by"] == "score" for h in after_init)
@@ -156,8 +198,16 @@ def test_history_records(live):
 
 
 def test_best_rule_evaluates_pretrained_policies_like_the_bank(bank, tmp_path):
-    selector = ActiveO2O(make_models(), env=pendulum, rule="best", train_steps=TRAIN, eval_steps=EVAL,
-                         run_dir=tmp_path, seed=SEED, pseudo_value=bank.pseudo_value)
+    selector = ActiveO2O(
+        make_models(),
+        env=pendulum,
+        rule="best",
+        train_steps=TRAIN,
+        eval_steps=EVAL,
+        run_dir=tmp_path,
+        seed=SEED,
+        pseudo_value=bank.pseudo_value,
+    )
     selector.learn(budget=N * (TRAIN + EVAL))
     outcome = replay("best", bank, seed=SEED)
     assert [h["lineage"] for h in selector.history] == outcome.choices == list(range(K))
@@ -169,8 +219,16 @@ def test_best_rule_evaluates_pretrained_policies_like_the_bank(bank, tmp_path):
 def test_random_rule_spends_nothing_and_returns_a_pretrained_policy(tmp_path):
     models = make_models()
     expected = [m.predict(OBS, deterministic=True)[0] for m in models]
-    selector = ActiveO2O(models, env=pendulum, rule="random", train_steps=TRAIN, eval_steps=EVAL, run_dir=tmp_path,
-                         seed=SEED, pseudo_value=-1000.0)
+    selector = ActiveO2O(
+        models,
+        env=pendulum,
+        rule="random",
+        train_steps=TRAIN,
+        eval_steps=EVAL,
+        run_dir=tmp_path,
+        seed=SEED,
+        pseudo_value=-1000.0,
+    )
     model = selector.learn(budget=N * (TRAIN + EVAL))
     assert selector.ledger.spent == 0 and selector.history == []
     best = selector.best
@@ -180,24 +238,39 @@ def test_random_rule_spends_nothing_and_returns_a_pretrained_policy(tmp_path):
 
 def test_stochastic_starts_live_equals_replay(tmp_path):
     """Stochastic starts and stochastic evaluation actions: the seeds still make live == replay."""
-    kwargs = {"train_steps": TRAIN, "eval_steps": 2 * EVAL, "seed": 3, "fixed_reset_seed": None,
-              "deterministic": False}
+    kwargs = {
+        "train_steps": TRAIN,
+        "eval_steps": 2 * EVAL,
+        "seed": 3,
+        "fixed_reset_seed": None,
+        "deterministic": False,
+    }
     bank = record_curve_bank(make_models(2), pendulum, n_iterations=3, true_eval_episodes=3, **kwargs)
     assert bank.true_values.shape == bank.values.shape == (2, 4)
     selector = ActiveO2O(make_models(2), env=pendulum, rule="fta", run_dir=tmp_path, **kwargs)
     selector.learn(budget=3 * (TRAIN + 2 * EVAL))
     outcome = replay("fta", bank, seed=3)
     assert [h["lineage"] for h in selector.history] == outcome.choices
-    assert [h["value"] for h in selector.history] == [bank.values[h["lineage"], h["iteration"]]
-                                                      for h in selector.history]
+    assert [h["value"] for h in selector.history] == [
+        bank.values[h["lineage"], h["iteration"]] for h in selector.history
+    ]
     assert selector.best["value"] == outcome.estimate  # outcome.value is the bank's true value
     assert (selector.best["lineage"], selector.best["iteration"]) == outcome.returned
     assert all(h["eval_episodes"] == 2 for h in selector.history)
 
 
 def test_eval_episodes_charges_what_it_takes(tmp_path):
-    selector = ActiveO2O(make_models(1), env=pendulum, rule="fts", train_steps=TRAIN, eval_episodes=2,
-                         run_dir=tmp_path, seed=0, pseudo_value=-1000.0, keep_policies=True)
+    selector = ActiveO2O(
+        make_models(1),
+        env=pendulum,
+        rule="fts",
+        train_steps=TRAIN,
+        eval_episodes=2,
+        run_dir=tmp_path,
+        seed=0,
+        pseudo_value=-1000.0,
+        keep_policies=True,
+    )
     # the budget plans for 2 episodes x 50 steps (the eval env's time limit) per evaluation
     selector.learn(budget=2 * (TRAIN + 100) + 30)
     assert len(selector.history) == 2
@@ -211,9 +284,18 @@ def test_eval_episodes_charges_what_it_takes(tmp_path):
 
 
 def test_record_lineage_values_do_not_depend_on_evaluating_the_pretrained_policy():
-    a = record_lineage(make_models(1)[0], pendulum, n_iterations=2, train_steps=TRAIN, eval_steps=EVAL, seed=5)
-    b = record_lineage(make_models(1)[0], pendulum, n_iterations=2, train_steps=TRAIN, eval_steps=EVAL, seed=5,
-                       evaluate_pretrained=False)
+    a = record_lineage(
+        make_models(1)[0], pendulum, n_iterations=2, train_steps=TRAIN, eval_steps=EVAL, seed=5
+    )
+    b = record_lineage(
+        make_models(1)[0],
+        pendulum,
+        n_iterations=2,
+        train_steps=TRAIN,
+        eval_steps=EVAL,
+        seed=5,
+        evaluate_pretrained=False,
+    )
     assert np.isfinite(a.values).all() and np.isnan(b.values[0])
     np.testing.assert_array_equal(a.values[1:], b.values[1:])
     assert np.asarray(a).shape == (3,)
@@ -223,10 +305,24 @@ def test_record_lineage_values_do_not_depend_on_evaluating_the_pretrained_policy
 def test_sb3_contrib_tqc_and_learning_starts_warning(tmp_path):
     from sb3_contrib import TQC
 
-    tqc = TQC("MlpPolicy", pendulum(), policy_kwargs={"net_arch": [16, 16], "n_critics": 2}, learning_starts=20,
-              batch_size=32, buffer_size=500, seed=0)
+    tqc = TQC(
+        "MlpPolicy",
+        pendulum(),
+        policy_kwargs={"net_arch": [16, 16], "n_critics": 2},
+        learning_starts=20,
+        batch_size=32,
+        buffer_size=500,
+        seed=0,
+    )
     with pytest.warns(UserWarning, match="first 20 online transitions take uniformly random actions"):
-        selector = ActiveO2O({"tqc": tqc}, env=pendulum, rule="fts", train_steps=TRAIN, eval_steps=EVAL,
-                             run_dir=tmp_path, pseudo_value=-1000.0)
+        selector = ActiveO2O(
+            {"tqc": tqc},
+            env=pendulum,
+            rule="fts",
+            train_steps=TRAIN,
+            eval_steps=EVAL,
+            run_dir=tmp_path,
+            pseudo_value=-1000.0,
+        )
     model = selector.learn(budget=2 * (TRAIN + EVAL))
     assert isinstance(model, TQC) and [h["iteration"] for h in selector.history] == [1, 2]

@@ -16,7 +16,13 @@ def pendulum() -> gym.Env:
 
 
 def sac(**kwargs) -> SAC:
-    params = {"policy_kwargs": {"net_arch": [8]}, "learning_starts": 0, "batch_size": 16, "buffer_size": 500, "seed": 0}
+    params = {
+        "policy_kwargs": {"net_arch": [8]},
+        "learning_starts": 0,
+        "batch_size": 16,
+        "buffer_size": 500,
+        "seed": 0,
+    }
     params.update(kwargs)
     return SAC("MlpPolicy", pendulum(), **params)
 
@@ -26,8 +32,14 @@ def _nothing_spent(run_dir) -> None:
 
 
 def test_budget_smaller_than_one_iteration_per_candidate(tmp_path):
-    selector = ActiveO2O([sac(), sac(seed=1), sac(seed=2)], env=pendulum, train_steps=50, eval_steps=50,
-                         run_dir=tmp_path, pseudo_value=-1000.0)
+    selector = ActiveO2O(
+        [sac(), sac(seed=1), sac(seed=2)],
+        env=pendulum,
+        train_steps=50,
+        eval_steps=50,
+        run_dir=tmp_path,
+        pseudo_value=-1000.0,
+    )
     with pytest.raises(ValueError, match="too small for rule 'active' with 3 candidates"):
         selector.learn(budget=250)
     _nothing_spent(tmp_path)
@@ -52,14 +64,20 @@ def test_learning_starts_beyond_the_first_iteration(tmp_path):
 
 def test_train_freq_that_would_overshoot(tmp_path):
     with pytest.raises(LineageError, match="train_freq"):
-        ActiveO2O([TD3("MlpPolicy", pendulum(), train_freq=(1, "episode"), learning_starts=0)], env=pendulum,
-                  train_steps=100, run_dir=tmp_path)
+        ActiveO2O(
+            [TD3("MlpPolicy", pendulum(), train_freq=(1, "episode"), learning_starts=0)],
+            env=pendulum,
+            train_steps=100,
+            run_dir=tmp_path,
+        )
     with pytest.raises(LineageError, match="train_freq"):
         ActiveO2O([sac(train_freq=3)], env=pendulum, train_steps=100, run_dir=tmp_path)
 
 
 def test_multi_env_models_and_factories_are_refused(tmp_path):
-    multi = SAC("MlpPolicy", make_vec_env(pendulum, n_envs=2), learning_starts=0, policy_kwargs={"net_arch": [8]})
+    multi = SAC(
+        "MlpPolicy", make_vec_env(pendulum, n_envs=2), learning_starts=0, policy_kwargs={"net_arch": [8]}
+    )
     with pytest.raises(LineageError, match="n_envs=2"):
         ActiveO2O([multi], env=pendulum, run_dir=tmp_path)
     with pytest.raises(LineageError, match="VecEnv with 2 env"):
@@ -85,5 +103,9 @@ def test_bad_rule_and_settings(tmp_path):
     with pytest.raises(LineageError, match="models is empty"):
         ActiveO2O([], env=pendulum, run_dir=tmp_path)
     with pytest.raises(LineageError, match="time limit"):
-        ActiveO2O([sac()], env=lambda: gym.make("Pendulum-v1", max_episode_steps=None).unwrapped,
-                  eval_episodes=2, run_dir=tmp_path)
+        ActiveO2O(
+            [sac()],
+            env=lambda: gym.make("Pendulum-v1", max_episode_steps=None).unwrapped,
+            eval_episodes=2,
+            run_dir=tmp_path,
+        )

@@ -36,10 +36,15 @@ def random_dataset(n_episodes: int = 6) -> OfflineData:
                 rows[key].append(value)
             obs, done = nxt, term or trunc
     return OfflineData(
-        observations=np.array(rows["obs"]), actions=np.array(rows["act"]), rewards=np.array(rows["rew"]),
-        next_observations=np.array(rows["next"]), terminations=np.array(rows["term"], dtype=np.float32),
-        truncations=np.array(rows["trunc"], dtype=np.float32), episode_ids=np.array(rows["ep"]),
-        observation_space=env.observation_space, action_space=env.action_space,
+        observations=np.array(rows["obs"]),
+        actions=np.array(rows["act"]),
+        rewards=np.array(rows["rew"]),
+        next_observations=np.array(rows["next"]),
+        terminations=np.array(rows["term"], dtype=np.float32),
+        truncations=np.array(rows["trunc"], dtype=np.float32),
+        episode_ids=np.array(rows["ep"]),
+        observation_space=env.observation_space,
+        action_space=env.action_space,
     )
 
 
@@ -49,10 +54,18 @@ def data() -> OfflineData:
 
 
 def make_models(data: OfflineData) -> dict:
-    ours = offline.TD3BC("MlpPolicy", pendulum(), policy_kwargs={"net_arch": [16, 16]}, batch_size=32,
-                         buffer_size=1000, seed=0)
-    stock = SAC("MlpPolicy", pendulum(), policy_kwargs={"net_arch": [16, 16]}, learning_starts=0, batch_size=32,
-                buffer_size=1000, seed=1)
+    ours = offline.TD3BC(
+        "MlpPolicy", pendulum(), policy_kwargs={"net_arch": [16, 16]}, batch_size=32, buffer_size=1000, seed=0
+    )
+    stock = SAC(
+        "MlpPolicy",
+        pendulum(),
+        policy_kwargs={"net_arch": [16, 16]},
+        learning_starts=0,
+        batch_size=32,
+        buffer_size=1000,
+        seed=1,
+    )
     for model in (ours, stock):
         offline.pretrain(model, data, gradient_steps=20)
     return {"td3bc": ours, "sac": stock}
@@ -75,7 +88,9 @@ def test_offline_candidates_share_the_data_and_resume_exactly(data, tmp_path):
     reference.learn(N * (TRAIN + EVAL))
     for lineage in reference.lineages:
         assert offline_data_of(lineage.model) is data  # by reference, never copied
-    assert (tmp_path / "a" / "lineages" / "sac" / "buffer_it0.npz").stat().st_size < 10_000  # no offline rows saved
+    assert (
+        tmp_path / "a" / "lineages" / "sac" / "buffer_it0.npz"
+    ).stat().st_size < 10_000  # no offline rows saved
 
     crashed = ActiveO2O(make_models(data), run_dir=tmp_path / "b", callbacks=[CrashAfter(3)], **kwargs)
     with pytest.raises(KeyboardInterrupt):

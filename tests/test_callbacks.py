@@ -39,8 +39,15 @@ def test_ledger_books_each_charge_once_and_never_goes_negative():
 
 def _sac() -> SAC:
     env = gym.make("Pendulum-v1", max_episode_steps=50)
-    return SAC("MlpPolicy", env, policy_kwargs={"net_arch": [8]}, learning_starts=0, batch_size=16, buffer_size=500,
-               seed=0)
+    return SAC(
+        "MlpPolicy",
+        env,
+        policy_kwargs={"net_arch": [8]},
+        learning_starts=0,
+        batch_size=16,
+        buffer_size=500,
+        seed=0,
+    )
 
 
 def test_callback_charges_every_transition_and_keeps_the_last_one():

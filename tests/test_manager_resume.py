@@ -88,8 +88,9 @@ def killed(script, tmp_path_factory):
     root = tmp_path_factory.mktemp("killed")
     run_dir = root / "run"
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, str(path), str(run_dir)], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, str(path), str(run_dir)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     deadline = time.monotonic() + 240
     try:
         while time.monotonic() < deadline:
@@ -170,7 +171,9 @@ def test_resume_charges_lost_transitions_and_never_repeats_a_finished_iteration(
     ledger = resumed.ledger
     assert ledger.spent == ledger.total("train") + ledger.total("eval") + entry["lost"] <= module.BUDGET
     assert ledger.total("train") == module.TRAIN * len(history)
-    assert len(history) == resumed.manager.state.n_iterations < module.N  # the lost transitions cost an iteration
+    assert (
+        len(history) == resumed.manager.state.n_iterations < module.N
+    )  # the lost transitions cost an iteration
 
 
 def test_a_complete_run_resumes_to_itself_and_other_runs_are_refused(script, reference):
@@ -181,8 +184,10 @@ def test_a_complete_run_resumes_to_itself_and_other_runs_are_refused(script, ref
     best = again.learn(module.BUDGET)
     assert again.ledger.spent == reference.ledger.spent and len(again.history) == len(reference.history)
     obs = np.zeros((2, 3), dtype=np.float32)
-    np.testing.assert_array_equal(best.predict(obs, deterministic=True)[0],
-                                  type(best).load(reference.best["path"]).predict(obs, deterministic=True)[0])
+    np.testing.assert_array_equal(
+        best.predict(obs, deterministic=True)[0],
+        type(best).load(reference.best["path"]).predict(obs, deterministic=True)[0],
+    )
     with pytest.raises(RunDirError, match="budget"):
         again.learn(module.BUDGET + 150)
     with pytest.raises(RunDirError, match="train_steps: run dir has 100, given 50"):
@@ -195,10 +200,19 @@ def test_a_complete_run_resumes_to_itself_and_other_runs_are_refused(script, ref
 
 def test_lineage_save_restore_continues_bit_for_bit(tmp_path):
     def make():
-        return SAC("MlpPolicy", gym.make("Pendulum-v1", max_episode_steps=50), policy_kwargs={"net_arch": [16]},
-                   learning_starts=0, batch_size=16, buffer_size=120, seed=3)
+        return SAC(
+            "MlpPolicy",
+            gym.make("Pendulum-v1", max_episode_steps=50),
+            policy_kwargs={"net_arch": [16]},
+            learning_starts=0,
+            batch_size=16,
+            buffer_size=120,
+            seed=3,
+        )
 
-    env_factory, eval_factory = resolve_env_factories(lambda: gym.make("Pendulum-v1", max_episode_steps=50), None, 0)
+    env_factory, eval_factory = resolve_env_factories(
+        lambda: gym.make("Pendulum-v1", max_episode_steps=50), None, 0
+    )
     protocol = EvaluationProtocol(50)
     lineage = Lineage(make(), 0, "a", env_factory, eval_factory, protocol, seed=4)
     ledger = BudgetLedger(10_000, 1)

@@ -91,7 +91,11 @@ class BudgetLedger:
             listener(lineage, kind, n)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"budget": self.budget, "names": list(self.names), "counts": {k: list(v) for k, v in self.counts.items()}}
+        return {
+            "budget": self.budget,
+            "names": list(self.names),
+            "counts": {k: list(v) for k, v in self.counts.items()},
+        }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> BudgetLedger:
@@ -100,7 +104,9 @@ class BudgetLedger:
             ledger.counts[kind] = [int(c) for c in data["counts"][kind]]
         ledger.spent = sum(sum(v) for v in ledger.counts.values())
         if ledger.spent > ledger.budget:
-            raise ValueError(f"corrupt ledger: {ledger.spent} transitions spent of a budget of {ledger.budget}.")
+            raise ValueError(
+                f"corrupt ledger: {ledger.spent} transitions spent of a budget of {ledger.budget}."
+            )
         return ledger
 
     def summary(self) -> dict[str, Any]:
@@ -138,8 +144,14 @@ class BudgetCallback(BaseCallback):
     :raises BudgetExceededError: at the start of ``learn`` if the budget cannot pay for one step
     """
 
-    def __init__(self, ledger: BudgetLedger, lineage: int, slice_steps: int | None = None, kind: str = "train",
-                 verbose: int = 0) -> None:
+    def __init__(
+        self,
+        ledger: BudgetLedger,
+        lineage: int,
+        slice_steps: int | None = None,
+        kind: str = "train",
+        verbose: int = 0,
+    ) -> None:
         super().__init__(verbose)
         if slice_steps is not None and slice_steps < 1:
             raise ValueError(f"slice_steps must be >= 1 transition, got {slice_steps}.")

@@ -87,7 +87,9 @@ class LineageTensorBoardCallback(SelectionCallback):
         own = self._writer("selection", dirnames[record["lineage"]])
         own.add_scalar("selection/value", float(record["value"]), step_after)
         own.add_scalar("selection/iteration", int(record["iteration"]), step_after)
-        for k, (mean, scale) in enumerate(zip(record.get("forecast_mean") or [], record.get("forecast_scale") or [])):
+        for k, (mean, scale) in enumerate(
+            zip(record.get("forecast_mean") or [], record.get("forecast_scale") or [])
+        ):
             if _finite(mean) and _finite(scale):
                 writer = self._writer("selection", dirnames[k])
                 writer.add_scalar("selection/forecast", float(mean), step_choice)
