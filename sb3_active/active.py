@@ -96,7 +96,9 @@ class ActiveO2O:
         ``eval_episodes × the eval env's time limit`` per evaluation, and charges what is taken)
     :param deterministic: deterministic actions during evaluation
     :param fixed_reset_seed: reset seed of the default eval env (``None``: stochastic starts)
-    :param run_dir: where the run is persisted and resumed from (default: a new temp dir)
+    :param run_dir: where the run is persisted and resumed from (default: a new temp dir). If it already
+        holds this run (same configuration, same pretrained models), the run resumes from disk and the
+        models given are only checked against it; if it holds another run, ``RunDirError``
     :param tensorboard_log: TensorBoard root for per-lineage scalars and each model's SB3 logs
     :param seed: seed of everything the run draws (lineage streams, the rule's RNG, v_R)
     :param pseudo_value: ``v_R`` (SPEC §2); ``None``: measured on the eval env with a uniformly random policy

@@ -289,6 +289,11 @@ def lineage_names(
         )
     if len(set(names)) != len(names):
         raise LineageError(f"lineage names must be unique, got {names}.")
+    if len({id(m) for m in items}) != len(items):
+        raise LineageError(
+            "the same model object is given twice; lineages never share weights or data. "
+            "Fix: build (or load) one model per candidate."
+        )
     return names, items
 
 

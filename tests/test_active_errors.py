@@ -100,6 +100,9 @@ def test_bad_rule_and_settings(tmp_path):
         ActiveO2O([sac()], env=pendulum, train_steps=0, run_dir=tmp_path)
     with pytest.raises(LineageError, match="names must be unique"):
         ActiveO2O({1: sac(), "1": sac(seed=1)}, env=pendulum, run_dir=tmp_path)
+    model = sac()
+    with pytest.raises(LineageError, match="same model object is given twice"):
+        ActiveO2O({"a": model, "b": model}, env=pendulum, run_dir=tmp_path)
     with pytest.raises(LineageError, match="models is empty"):
         ActiveO2O([], env=pendulum, run_dir=tmp_path)
     with pytest.raises(LineageError, match="time limit"):
