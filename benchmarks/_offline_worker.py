@@ -103,7 +103,7 @@ def serve(
                 counter = FlopCounterMode(display=False)
                 with counter:
                     run(states[algo], n)
-                by_op = {str(k): int(v) for k, v in counter.get_flop_counts().get("Global", {}).items()}
+                by_op = {str(k): v / n for k, v in counter.get_flop_counts().get("Global", {}).items()}
                 _reply({"ok": True, "flops_per_step": counter.get_total_flops() / n, "by_op": by_op})
             elif kind == "profile":
                 from torch.profiler import ProfilerActivity, profile

@@ -18,8 +18,9 @@ What it does, in one process:
    one lineage can collect in the paper's run, a 1 M budget at 4 K training +
    1 K evaluation transitions per iteration); pretrains each for
    ``--pretrain-steps`` gradient steps on the shared data and then runs a short
-   online ``learn(--online-steps)`` so that its own buffer, optimiser state and
-   env exist. RSS after each model.
+   online ``learn(--online-steps)`` (``learning_starts`` set so that the last
+   ``--online-updates`` steps train: the 2 shared cores cannot afford more) so that
+   its own buffer, optimiser state and env exist. RSS after each model.
 4. End-of-run projection: writes ``--fill-online-total`` transitions (default
    800 K, the training transitions of a whole 1 M-budget run, split evenly over
    the 16 buffers) into the online buffers' arrays, so that the pages a finished
@@ -142,6 +143,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         cls = ALGORITHMS[algo]
         kwargs: dict[str, Any] = {
             "buffer_size": args.online_buffer_size,
+            "learning_starts": max(0, args.online_steps - args.online_updates),
             "seed": i,
             "verbose": 0,
             "device": "cpu",
@@ -208,7 +210,8 @@ def to_markdown(r: dict[str, Any]) -> str:
         (
             f"Date {r['date']}. Grid `{s['grid']}`; synthetic Hopper-sized dataset ({s['n_transitions']:,} transitions, "
             f"obs {OBS_DIM}, act {ACT_DIM}); per model: online buffer of {s['online_buffer_size']:,} transitions, "
-            f"{s['pretrain_steps']} pretraining steps, `learn({s['online_steps']})` on its own Hopper-v5 env; then "
+            f"{s['pretrain_steps']} pretraining steps, `learn({s['online_steps']})` on its own Hopper-v5 env "
+            f"(the last {s['online_updates']} steps with gradient updates); then "
             f"{r['online_transitions_filled']:,} online transitions written into the 16 buffers (the training "
             "transitions of a whole 1 M-budget run, 4 K train + 1 K eval per iteration)."
         ),
@@ -245,7 +248,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--n-transitions", type=int, default=1_000_000)
     parser.add_argument("--online-buffer-size", type=int, default=800_000)
     parser.add_argument("--pretrain-steps", type=int, default=10)
-    parser.add_argument("--online-steps", type=int, default=300)
+    parser.add_argument("--online-steps", type=int, default=1000, help="environment steps of the short learn")
+    parser.add_argument(
+        "--online-updates",
+        type=int,
+        default=20,
+        help="of which the last N train (learning_starts = steps - N)",
+    )
     parser.add_argument("--fill-online-total", type=int, default=800_000)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--suffix", default="")
