@@ -204,9 +204,11 @@ def plot_lineage_values(run: RunRecord, path: Path) -> Path:
         ax.scatter(
             [h.transitions for h in switches],
             [h.value for h in switches],
-            marker="x",
-            s=60,
-            color="black",
+            marker="o",
+            s=110,
+            facecolors="none",
+            edgecolors="black",
+            linewidths=1.2,
             zorder=5,
             label="switched to this lineage",
         )
@@ -370,7 +372,7 @@ def write_report(run_dir: str | os.PathLike[str], print_table: bool = True) -> P
         "",
         "![lineage values](lineage_values.png)",
         "",
-        ("Black crosses mark the first iteration after the rule switched lineage (dotted lines: where the switch "
+        ("Black rings mark the first iteration after the rule switched lineage (dotted lines: where the switch "
         "happened); the star is the returned policy."),
         "",
         "## Budget per candidate",
