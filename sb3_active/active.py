@@ -42,6 +42,7 @@ from sb3_active.lineage import (
     check_model,
     class_path,
     lineage_names,
+    max_episode_steps,
     offline_data_of,
     policy_fingerprint,
     record_curve_bank,
@@ -240,6 +241,14 @@ class ActiveO2O:
                 check_model(model, name, train_steps, probe)
                 check_model(model, name, train_steps, eval_probe)
             protocol.cost_bound(eval_probe)
+            limit = max_episode_steps(eval_probe)
+            if protocol.eval_episodes is None and limit is not None and protocol.eval_steps < limit:
+                warnings.warn(
+                    f"eval_steps={protocol.eval_steps} is shorter than the eval env's episodes ({limit} steps): an "
+                    "evaluation may end before any episode does and then estimates from a partial return. Fix: "
+                    f"eval_steps >= {limit}, or eval_episodes=.",
+                    stacklevel=3,
+                )
             return None if probe.spec is None else probe.spec.id
         finally:
             probe.close()

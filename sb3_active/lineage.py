@@ -654,7 +654,15 @@ class Lineage:
         with isolated_rng():
             eval_seed = derive_seed(self.seed, self.index, _KEY_EVAL, it)
             seed_global_rng(eval_seed)
-            return run_evaluation(self.model, self.eval_env, self.protocol, eval_seed, charge)
+            result = run_evaluation(self.model, self.eval_env, self.protocol, eval_seed, charge)
+        if result.partial:
+            warnings.warn(
+                f"lineage '{self.name}': no evaluation episode ended within eval_steps={self.protocol.eval_steps}, "
+                "so its value is the return of an unfinished episode. Fix: raise eval_steps to the episode length "
+                "or evaluate by eval_episodes.",
+                stacklevel=2,
+            )
+        return result
 
     def evaluate_true(self, n_episodes: int, iteration: int | None = None) -> float:
         """A more accurate value for scoring curve banks: ``n_episodes`` episodes, not charged."""

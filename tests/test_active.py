@@ -326,3 +326,20 @@ def test_sb3_contrib_tqc_and_learning_starts_warning(tmp_path):
         )
     model = selector.learn(budget=2 * (TRAIN + EVAL))
     assert isinstance(model, TQC) and [h["iteration"] for h in selector.history] == [1, 2]
+
+
+def test_evaluations_shorter_than_an_episode_warn_and_are_flagged(tmp_path):
+    with pytest.warns(UserWarning, match="shorter than the eval env's episodes"):
+        selector = ActiveO2O(
+            make_models(1),
+            env=pendulum,
+            rule="fts",
+            train_steps=TRAIN,
+            eval_steps=30,
+            run_dir=tmp_path,
+            pseudo_value=-1000.0,
+        )
+    with pytest.warns(UserWarning, match="no evaluation episode ended within eval_steps=30"):
+        selector.learn(budget=TRAIN + 30)
+    (record,) = selector.history
+    assert record["eval_partial"] and record["eval_episodes"] == 0 and record["eval_transitions"] == 30

@@ -58,7 +58,9 @@ SCRIPT = textwrap.dedent(
 
 
     if __name__ == "__main__":
-        make_selector(sys.argv[1]).learn(BUDGET)
+        selector = make_selector(sys.argv[1])  # resumes by itself when the run dir holds this run
+        print("started", flush=True)
+        selector.learn(BUDGET)
     """
 )
 
@@ -264,3 +266,48 @@ def test_ctrl_c_mid_iteration_charges_exactly_what_was_spent(script, tmp_path):
     assert entry["lost"] == 30 == resumed.ledger.total("lost") and entry["iteration"] == 1
     resumed.learn(module.BUDGET)
     assert resumed.ledger.spent == resumed.ledger.total("train") + resumed.ledger.total("eval") + 30
+
+
+def test_sigkill_at_random_instants_keeps_the_run_consistent(script, tmp_path):
+    """Kill the run three times at random instants (start-up, saving, committing, training, evaluating ...);
+    each restart resumes by itself; the finished run is consistent."""
+    path, module = script
+    run_dir = tmp_path / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    rng = np.random.default_rng(0)
+    kills = 0
+    for delay in rng.uniform(0.0, 3.0, size=3):
+        proc = subprocess.Popen(
+            [sys.executable, str(path), str(run_dir)],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+            assert proc.stdout.readline().strip() == b"started"
+            time.sleep(delay)
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGKILL)
+                kills += 1
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGKILL)
+            proc.wait()
+    selector = module.make_selector(run_dir)
+    selector.learn(module.BUDGET)
+    history, ledger = selector.history, selector.ledger
+    assert kills >= 1 and len(selector.manager.interruptions) <= kills
+    assert [h["step"] for h in history] == list(range(len(history)))
+    for i in range(2):
+        mine = [h["iteration"] for h in history if h["lineage"] == i]
+        assert mine == list(range(1, len(mine) + 1))
+        assert (
+            selector.lineages[i].model.num_timesteps == module.TRAIN * len(mine) == ledger.counts["train"][i]
+        )
+    lost = sum(e["lost"] for e in selector.manager.interruptions)
+    assert (
+        ledger.total("lost") == lost and ledger.spent == ledger.total("train") + ledger.total("eval") + lost
+    )
+    assert ledger.spent <= module.BUDGET and len(history) == selector.manager.state.n_iterations
+    assert not (run_dir / "inflight.json").exists()
+    assert selector.best["value"] == max(h["value"] for h in history)
