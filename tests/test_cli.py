@@ -140,3 +140,35 @@ def test_every_command_has_complete_help(capsys):
     assert "--torch-threads" in top
     for option in ("--backend", "--workers", "--ray-address", "--run-dir", "--seed", "--behavior-policy", "-n NAME"):
         assert option in run_help
+
+
+def test_bank_then_replay_matches_the_live_run(tiny_config: Path, capsys, monkeypatch):
+    monkeypatch.chdir(tiny_config.parent)
+    # in this process (--workers 0); reuses the candidates pretrained by the test above when it ran
+    assert main(["bank", str(tiny_config), "--run-dir", "local", "--workers", "0", "--no-progress"]) == 0
+    run_dir = tiny_config.parent / "local" / "tiny" / "seed_0"
+    bank_file = run_dir / "bank" / "bank.json"
+    assert f"Curve bank:   {Path('local/tiny/seed_0/bank/bank.json')}" in capsys.readouterr().out
+    from sb3_active.bank import CurveBank, replay
+
+    bank = CurveBank.load(bank_file)
+    assert bank.values.shape == (2, 5) and bank.names == ["td3bc", "iql"]
+    assert bank.pseudo_value == -1200.0
+    # re-running the bank records nothing again
+    stamp = bank_file.with_name("lineage_000.json").stat().st_mtime_ns
+    assert main(["bank", str(tiny_config), "--run-dir", "local", "--workers", "0", "--no-progress"]) == 0
+    assert "Recording 0 of 2 lineages" in capsys.readouterr().err
+    assert bank_file.with_name("lineage_000.json").stat().st_mtime_ns == stamp
+
+    assert main(["replay", str(bank_file), "--rules", "active", "fta", "random", "--seeds", "0", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "active" in out and "fta" in out
+    assert (run_dir / "bank" / "bank_report.md").is_file()
+    assert (run_dir / "bank" / "bank_scores.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # live == replay, when the live run exists: same choices, same returned value
+    history_file = run_dir / "online" / "history.json"
+    if history_file.is_file():
+        history = json.loads(history_file.read_text())
+        outcome = replay("active", bank, seed=0)
+        assert outcome.choices == [h["lineage"] for h in history]
+        assert outcome.estimate == max(h["value"] for h in history)

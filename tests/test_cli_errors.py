@@ -1,0 +1,96 @@
+"""Mistakes a user can make with `sb3-active run`: one clear message, exit 2, nothing trained."""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from sb3_active.cli import main
+
+CONFIG = """
+exp:
+  env_id: Pendulum-v1
+  dataset:
+    id: DATASET
+    COLLECT
+  candidates:
+    - algo: td3bc
+  pretrain_steps: 10
+  budget: 400
+  train_steps: 100
+  eval_steps: 100
+"""
+
+
+def write_config(tmp_path: Path, dataset_id: str, collect: str = "", env_id: str = "Pendulum-v1") -> Path:
+    text = textwrap.dedent(CONFIG).replace("DATASET", dataset_id).replace("COLLECT", collect)
+    path = tmp_path / "exp.yml"
+    path.write_text(text.replace("Pendulum-v1", env_id))
+    return path
+
+
+def run_and_get_error(path: Path, tmp_path: Path, capsys, *extra: str) -> str:
+    code = main(["run", str(path), "--run-dir", str(tmp_path / "runs"), "--no-progress", *extra])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "Traceback" not in err
+    assert not (tmp_path / "runs" / "exp" / "seed_0" / "candidates").exists()  # nothing trained
+    return err
+
+
+def test_missing_dataset_without_recipe(tmp_path: Path, capsys):
+    path = write_config(tmp_path, "test/nowhere/none-v0")
+    err = run_and_get_error(path, tmp_path, capsys)
+    assert "dataset 'test/nowhere/none-v0' is not in the local Minari root" in err
+    assert "sb3-active collect" in err and "collect: recipe" in err
+
+
+def test_behavior_checkpoint_from_an_unset_variable(tmp_path: Path, capsys, monkeypatch):
+    monkeypatch.delenv("SB3ACTIVE_BEHAVIOR_DIR", raising=False)
+    collect = "collect: {policy: $SB3ACTIVE_BEHAVIOR_DIR/Pendulum-v1/medium.zip, n_steps: 100}"
+    path = write_config(tmp_path, "test/pendulum/unset-var-v0", collect)
+    err = run_and_get_error(path, tmp_path, capsys)
+    assert "key 'exp.dataset.collect.policy'" in err
+    assert "$SB3ACTIVE_BEHAVIOR_DIR" in err and "--behavior-policy PATH" in err
+    err = run_and_get_error(path, tmp_path, capsys, "--behavior-policy", str(tmp_path / "missing.zip"))
+    assert "missing.zip" in err
+
+
+def test_dataset_of_another_env(tmp_path: Path, capsys):
+    from sb3_active.data import collect
+
+    collect("Pendulum-v1", "random", n_steps=50, dataset_id="test/pendulum/other-env-v0")
+    path = write_config(tmp_path, "test/pendulum/other-env-v0", env_id="MountainCarContinuous-v0")
+    err = run_and_get_error(path, tmp_path, capsys)
+    assert "key 'exp.env_id' is 'MountainCarContinuous-v0'" in err
+    assert "collected on 'Pendulum-v1'" in err
+
+
+def test_run_dir_of_another_config_is_refused(tmp_path: Path, capsys):
+    from sb3_active.experiment import prepare_run_dir, run_paths
+    from sb3_active.zoo import load_config
+
+    path = write_config(tmp_path, "test/pendulum/other-env-v0")
+    config = load_config(path)
+    paths = run_paths(config, 0, tmp_path / "runs")
+    prepare_run_dir(config, paths, 0)
+    path.write_text(path.read_text().replace("algo: td3bc", "algo: iql"))
+    changed = load_config(path)
+    from sb3_active.experiment import ExperimentError
+
+    with pytest.raises(ExperimentError, match="was made by another config"):
+        prepare_run_dir(changed, paths, 0)
+
+
+def test_select_before_pretrain(tmp_path: Path, capsys):
+    from sb3_active.data import collect, dataset_exists
+
+    if not dataset_exists("test/pendulum/other-env-v0"):
+        collect("Pendulum-v1", "random", n_steps=50, dataset_id="test/pendulum/other-env-v0")
+    path = write_config(tmp_path, "test/pendulum/other-env-v0")
+    code = main(["select", str(path), "--run-dir", str(tmp_path / "runs"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "candidates not pretrained yet: td3bc" in err and "sb3-active pretrain" in err
