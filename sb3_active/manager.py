@@ -267,7 +267,15 @@ class ActiveSelectionManager:
                     break
                 info = _json_info(rule.last_info)
                 t_select = time.perf_counter() - t0
-                self._iteration(int(i), info, cost, t_select)
+                try:
+                    self._iteration(int(i), info, cost, t_select)
+                except BaseException:
+                    # the in-memory lineage may be half fine-tuned: only a reload from disk is safe now;
+                    # inflight.json stays (with the exact count) unless the iteration was committed
+                    self.interrupted = True
+                    if self._journal is not None:
+                        self._journal_close(keep_file=True)
+                    raise
             self.complete = True
             t0 = time.perf_counter()
             self._commit()
@@ -289,16 +297,10 @@ class ActiveSelectionManager:
         spent_before = ledger.spent
         self._journal_open(i, iteration, cost)
         t0 = time.perf_counter()
-        try:
-            train = lineage.fine_tune(self.train_steps, ledger, self.sb3_callbacks) if fine_tunes else 0
-            t1 = time.perf_counter()
-            evaluation = lineage.evaluate(ledger, iteration=iteration)
-            t2 = time.perf_counter()
-        except BaseException:
-            # leave inflight.json on disk: a resume charges what this iteration spent
-            self.interrupted = True
-            self._journal_close(keep_file=True)
-            raise
+        train = lineage.fine_tune(self.train_steps, ledger, self.sb3_callbacks) if fine_tunes else 0
+        t1 = time.perf_counter()
+        evaluation = lineage.evaluate(ledger, iteration=iteration)
+        t2 = time.perf_counter()
         journal_time, self._journal_time = self._journal_time, 0.0
         state.record(i, evaluation.value, fine_tuned=fine_tunes)
         best = state.best
