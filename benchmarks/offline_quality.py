@@ -66,14 +66,136 @@ def evaluate(model: Any, env: Any, episodes: int, seed: int = EVAL_SEED) -> list
     return returns
 
 
-def run_file(dataset_id: str, algo: str) -> Path:
-    return RUNS / f"{dataset_id.replace('/', '__')}__{algo}.json"
+def code_version() -> str:
+    """``<git HEAD>`` of the checkout plus a hash of ``sb3_active/offline/*.py`` as imported (they may be uncommitted)."""
+    import hashlib
+    import subprocess
+
+    head = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=False
+    ).stdout.strip()
+    digest = hashlib.sha1()
+    for path in sorted((ROOT / "sb3_active" / "offline").glob("*.py")):
+        digest.update(path.read_bytes())
+    return f"{head or '?'}+offline-src-{digest.hexdigest()[:10]}"
+
+
+CODE_VERSION = code_version()
+
+
+def run_file(dataset_id: str, algo: str, library: str = "ours") -> Path:
+    suffix = "" if library == "ours" else f"__{library}"
+    return RUNS / f"{dataset_id.replace('/', '__')}__{algo}{suffix}.json"
+
+
+class TorchScriptPolicy:
+    """A d3rlpy policy saved with ``save_policy`` (TorchScript), with SB3's ``predict`` signature."""
+
+    def __init__(self, path: str) -> None:
+        import torch
+
+        self._torch = torch
+        self._policy = torch.jit.load(path)
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, None]:
+        with self._torch.no_grad():
+            x = self._torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
+            return self._policy(x)[0].numpy(), None
+
+
+def _reference_values(data: Any, env: Any) -> tuple[float, float]:
+    """(dataset mean episode return, random-policy return) of ``data``."""
+    from sb3_active.data import random_policy_value
+
+    meta = data.metadata
+    dataset_mean = float(meta.get("behavior_mean_return", np.mean(data.episode_returns())))
+    random_return = meta.get("ref_min_score")
+    if random_return is None:
+        random_return = random_policy_value(
+            data.env_spec.id if data.env_spec is not None else env, n_episodes=10
+        )
+    return dataset_mean, float(random_return)
+
+
+def run_reference(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[str, Any]:
+    """The same measurement for d3rlpy 2.8.1's implementation (trained in its venv, evaluated here)."""
+    import subprocess
+
+    from offline_speed import ensure_d3rlpy_venv
+
+    from sb3_active.data import load_dataset
+
+    data = load_dataset(dataset_id)
+    env = data.make_env(eval=True)
+    work = BENCH_DIR / "work"
+    work.mkdir(parents=True, exist_ok=True)
+    slug = dataset_id.replace("/", "__")
+    npz = work / f"quality_{slug}.npz"
+    if not npz.exists():
+        fields = ("observations", "actions", "rewards", "next_observations", "terminations", "truncations")
+        np.savez(npz, **{k: getattr(data, k) for k in fields}, episode_ids=data.episode_ids)
+    checkpoints = sorted({round(args.steps * (k + 1) / args.evals) for k in range(args.evals)})
+    python = ensure_d3rlpy_venv()
+    proc = subprocess.run(
+        [
+            str(python),
+            str(BENCH_DIR / "_offline_d3rlpy_quality.py"),
+            str(npz),
+            algo,
+            str(args.steps),
+            str(work / f"quality_{slug}_{algo}_d3rlpy.pt"),
+            ",".join(map(str, checkpoints)),
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+        cwd=str(BENCH_DIR),
+    )
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("@@RESULT ")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"d3rlpy {algo} failed (rc={proc.returncode}): {proc.stderr[-2000:]}")
+    reply = json.loads(lines[-1][len("@@RESULT ") :])
+    curve = []
+    for saved in reply["policies"]:
+        returns = evaluate(TorchScriptPolicy(saved["path"]), env, args.episodes)
+        curve.append({"steps": saved["steps"], "mean_return": float(np.mean(returns)), "returns": returns})
+        print(
+            f"  d3rlpy {LABELS[algo]} {dataset_id} step {saved['steps']}: return {np.mean(returns):.1f}",
+            flush=True,
+        )
+    dataset_mean, random_return = _reference_values(data, env)
+    final = curve[-1]
+    denominator = dataset_mean - random_return
+    return {
+        "dataset_id": dataset_id,
+        "algo": algo,
+        "library": "d3rlpy 2.8.1",
+        "steps": args.steps,
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "mean_return": final["mean_return"],
+        "std_return": float(np.std(final["returns"])),
+        "returns": final["returns"],
+        "curve": curve,
+        "dataset_mean_return": dataset_mean,
+        "dataset_episodes": len(data.episode_returns()),
+        "dataset_transitions": data.n_transitions,
+        "random_return": random_return,
+        "normalized_vs_dataset": 100.0 * (final["mean_return"] - random_return) / denominator
+        if denominator
+        else None,
+        "pretrain_seconds": reply["seconds"],
+        "steps_per_second": args.steps / reply["seconds"] if reply["seconds"] else None,
+        "load_average": os.getloadavg(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "command": "cd " + shlex.quote(str(ROOT)) + " && " + shlex.join([".venv/bin/python", *sys.argv]),
+    }
 
 
 def run_one(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[str, Any]:
     import torch
 
-    from sb3_active.data import load_dataset, random_policy_value
+    from sb3_active.data import load_dataset
     from sb3_active.offline import ALGORITHMS
 
     torch.manual_seed(args.seed)
@@ -93,19 +215,14 @@ def run_one(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[str, A
         returns = evaluate(model, env, args.episodes)
         curve.append({"steps": done_steps, "mean_return": float(np.mean(returns)), "returns": returns})
         print(f"  {LABELS[algo]} {dataset_id} step {done_steps}: return {np.mean(returns):.1f}", flush=True)
-    meta = data.metadata
     returns_all = data.episode_returns()
-    dataset_mean = float(meta.get("behavior_mean_return", np.mean(returns_all)))
-    random_return = meta.get("ref_min_score")
-    if random_return is None:
-        random_return = random_policy_value(
-            data.env_spec.id if data.env_spec is not None else env, n_episodes=10
-        )
+    dataset_mean, random_return = _reference_values(data, env)
     final = curve[-1]
     denominator = dataset_mean - float(random_return)
     return {
         "dataset_id": dataset_id,
         "algo": algo,
+        "library": "sb3_active",
         "steps": args.steps,
         "episodes": args.episodes,
         "seed": args.seed,
@@ -128,6 +245,7 @@ def run_one(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[str, A
         "torch_threads": torch.get_num_threads(),
         "load_average": os.getloadavg(),
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "code_version": CODE_VERSION,
         "command": "cd " + shlex.quote(str(ROOT)) + " && " + shlex.join([".venv/bin/python", *sys.argv]),
     }
 
@@ -154,14 +272,19 @@ def build_table(runs: list[dict[str, Any]]) -> str:
         ),
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in sorted(
-        runs, key=lambda r: (r["dataset_id"], ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 99)
-    ):
-        curve = ", ".join(f"{c['steps'] // 1000}K: {c['mean_return']:.0f}" for c in r["curve"])
+
+    def order(r: dict[str, Any]) -> tuple:
+        return (r["dataset_id"], ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 99, r.get("library", ""))
+
+    for r in sorted(runs, key=order):
+        label = LABELS.get(r["algo"], r["algo"])
+        if r.get("library", "sb3_active") != "sb3_active":
+            label += f" ({r['library']})"
+        curve = ", ".join(f"{c['steps']:,}: {c['mean_return']:.0f}" for c in r["curve"])
         norm = r.get("normalized_vs_dataset")
         sps = r.get("steps_per_second")
         lines.append(
-            f"| {r['dataset_id']} | {LABELS.get(r['algo'], r['algo'])} | {r['steps']:,} "
+            f"| {r['dataset_id']} | {label} | {r['steps']:,} "
             f"| {r['mean_return']:.1f} ± {r['std_return']:.1f} ({r['episodes']}) | {r['dataset_mean_return']:.1f} "
             f"| {r['random_return']:.1f} | {'n/a' if norm is None else f'{norm:.0f}'} | {curve} "
             f"| {'n/a' if sps is None else f'{sps:.1f}'} |"
@@ -190,6 +313,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the machine is shared)")
     parser.add_argument("--force", action="store_true", help="re-run finished algorithm x dataset pairs")
+    parser.add_argument(
+        "--reference",
+        action="store_true",
+        help="also train d3rlpy 2.8.1's version (its venv) and evaluate it here",
+    )
     parser.add_argument("--table-only", action="store_true")
     parser.add_argument("--notes", default="", help="text for the Notes section of the table")
     args = parser.parse_args(argv)
@@ -199,24 +327,26 @@ def main(argv: list[str] | None = None) -> None:
     RUNS.mkdir(parents=True, exist_ok=True)
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
     if not args.table_only:
-        for dataset_id in args.datasets:
-            for algo in algos:
-                path = run_file(dataset_id, algo)
-                if path.exists() and not args.force:
-                    old = json.loads(path.read_text())
-                    if (old["steps"], old["episodes"], old["seed"]) == (args.steps, args.episodes, args.seed):
-                        print(f"skip {dataset_id} {algo}: done ({old['mean_return']:.1f})", flush=True)
-                        continue
-                print(f"run {dataset_id} {algo} ({args.steps} steps)", flush=True)
-                try:
-                    result = run_one(dataset_id, algo, args)
-                except Exception as exc:  # noqa: BLE001 (one failing algorithm must not stop the others)
-                    print(f"FAILED {dataset_id} {algo}: {type(exc).__name__}: {exc}", flush=True)
+        libraries = ["ours", "d3rlpy"] if args.reference else ["ours"]
+        for dataset_id, algo, library in [
+            (d, a, lib) for d in args.datasets for a in algos for lib in libraries
+        ]:
+            path = run_file(dataset_id, algo, library)
+            if path.exists() and not args.force:
+                old = json.loads(path.read_text())
+                if (old["steps"], old["episodes"], old["seed"]) == (args.steps, args.episodes, args.seed):
+                    print(f"skip {dataset_id} {algo} {library}: done ({old['mean_return']:.1f})", flush=True)
                     continue
-                tmp = path.with_suffix(".tmp")
-                tmp.write_text(json.dumps(result, indent=1) + "\n")
-                tmp.replace(path)
-                write_table(args.notes)
+            print(f"run {dataset_id} {algo} {library} ({args.steps} steps)", flush=True)
+            try:
+                result = (run_one if library == "ours" else run_reference)(dataset_id, algo, args)
+            except Exception as exc:  # noqa: BLE001 (one failing algorithm must not stop the others)
+                print(f"FAILED {dataset_id} {algo} {library}: {type(exc).__name__}: {exc}", flush=True)
+                continue
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(result, indent=1) + "\n")
+            tmp.replace(path)
+            write_table(args.notes)
     write_table(args.notes)
     print((RESULTS / "offline_quality.md").read_text())
 
