@@ -15,7 +15,8 @@ One file holds one or more experiments; each top-level key is an experiment name
             policy_kwargs: "dict(net_arch=[256, 256])"
           grid:                            # one axis per key; "default" = the algorithm's default,
             batch_size: [default, x0.5]    #   "x0.5" = half of it, a number = that value,
-            learning_rate: [default, x0.5] #   "lin_3e-4" = a linear schedule from 3e-4 to 0
+            learning_rate: [default, x0.5] #   "lin_3e-4" = a linear schedule from 3e-4 to 0;
+                                           #   "a+b: [...]" sets a and b together
       pretrain_steps: !!float 2e5          # offline gradient steps per candidate
       budget: !!float 1e6                  # online transitions, training + evaluation
       train_steps: 4000                    # training transitions per iteration
@@ -494,11 +495,14 @@ def _expand_candidates(
         policy = v.string(f"{ekey}.policy", entry.get("policy", "MlpPolicy"))
         fixed = dict(v.mapping(f"{ekey}.hyperparams", entry.get("hyperparams") or {}))
         grid = dict(v.mapping(f"{ekey}.grid", entry.get("grid") or {}))
+        # an axis "a+b" sets hyperparameters a and b together (e.g. both learning rates of Cal-QL)
+        axis_members = {gname: [m.strip() for m in str(gname).split("+")] for gname in grid}
         for gname, values in grid.items():
             if not isinstance(values, list) or not values:
                 raise v.error(f"{ekey}.grid.{gname}", f"must be a non-empty list of values, got {values!r}")
-            if gname in fixed:
-                raise v.error(f"{ekey}.grid.{gname}", "is also set in hyperparams; keep it in one place")
+            for member in axis_members[gname]:
+                if member in fixed:
+                    raise v.error(f"{ekey}.grid.{gname}", f"'{member}' is also set in hyperparams; keep it in one place")
         pretrain_steps = entry.get("pretrain_steps", default_pretrain_steps)
         if pretrain_steps is None:
             raise v.error("pretrain_steps", "missing (set it at the top level or per candidate entry)")
@@ -512,7 +516,10 @@ def _expand_candidates(
             cls = registry[algo]
             params = _constructor_parameters(cls)
             allowed = sorted([p for p in params if p not in _RESERVED_HYPERPARAMS] + list(_SPECIAL_HYPERPARAMS))
-            for hname in list(fixed) + grid_names:
+            members = [m for g in grid_names for m in axis_members[g]]
+            if len(set(members)) != len(members):
+                raise v.error(f"{ekey}.grid", f"a hyperparameter appears on two axes: {grid_names}")
+            for hname in list(fixed) + members:
                 section = "hyperparams" if hname in fixed else "grid"
                 if hname in _RESERVED_HYPERPARAMS:
                     raise v.error(
@@ -527,10 +534,11 @@ def _expand_candidates(
                 point: dict[str, Any] = {}
                 for gname, token in zip(grid_names, combo):
                     gkey = f"{ekey}.grid.{gname}"
-                    value = _resolve_grid_value(v, gkey, gname, token, params)
                     point[gname] = token
-                    if value is not None:
-                        hyper[gname] = _check_hyperparam_value(v, gkey, gname, value, cls)
+                    for member in axis_members[gname]:
+                        value = _resolve_grid_value(v, gkey, member, token, params)
+                        if value is not None:
+                            hyper[member] = _check_hyperparam_value(v, gkey, member, value, cls)
                 name = prefix or algo
                 if point:
                     name += "-" + "-".join(f"{g}={_format_token(t)}" for g, t in point.items())

@@ -61,8 +61,12 @@ def test_paper_grid_is_16_candidates_with_resolved_defaults():
         defaults = inspect.signature(registry[algo].__init__).parameters
         bs = sorted({c.hyperparams.get("batch_size", defaults["batch_size"].default) for c in mine})
         assert bs == [defaults["batch_size"].default // 2, defaults["batch_size"].default]
-        lrs = sorted({c.hyperparams.get("learning_rate", defaults["learning_rate"].default) for c in mine})
-        assert lrs == pytest.approx([defaults["learning_rate"].default / 2, defaults["learning_rate"].default])
+        lr_names = ["learning_rate", "actor_learning_rate"] if algo == "calql" else ["learning_rate"]
+        for lr in lr_names:  # Cal-QL's two learning rates are halved together
+            lrs = sorted({c.hyperparams.get(lr, defaults[lr].default) for c in mine})
+            assert lrs == pytest.approx([defaults[lr].default / 2, defaults[lr].default])
+        if algo == "calql":
+            assert all(("learning_rate" in c.hyperparams) == ("actor_learning_rate" in c.hyperparams) for c in mine)
     assert config.budget == 1_000_000 and config.candidates[0].pretrain_steps == 200_000
     assert config.n_iterations == 200
     assert config.rule == "active" and config.rule_kwargs == {"window": 3}

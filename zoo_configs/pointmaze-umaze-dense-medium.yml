@@ -19,7 +19,15 @@ pointmaze-umaze-dense-medium:
       n_steps: 100000
       seed: 0
   candidates:
-    - algo: [awac, iql, calql, rebrac]
+    - algo: [awac, iql]
+      grid:
+        batch_size: [default, x0.5]
+        learning_rate: [default, x0.5]
+    - algo: calql                           # Cal-QL has two learning rates (critic 3e-4, actor 1e-4):
+      grid:                                 # "a+b" halves both together
+        batch_size: [default, x0.5]
+        learning_rate+actor_learning_rate: [default, x0.5]
+    - algo: rebrac
       grid:
         batch_size: [default, x0.5]
         learning_rate: [default, x0.5]
