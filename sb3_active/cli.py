@@ -146,9 +146,10 @@ def build_parser() -> argparse.ArgumentParser:
         "report",
         help="write report.md and PNG plots of a run directory and print its summary table",
         description=(
-            "Read a run directory (RUN_DIR/NAME/seed_s, or RUN_DIR/NAME to report every seed) and write "
-            "report.md with the plots lineage_values.png (value vs transitions spent, switch points), "
-            "budget_per_candidate.png and best_value.png; print the candidate table."
+            "Read a run directory (RUN_DIR/NAME/seed_s, or RUN_DIR/NAME to report every seed plus a "
+            "summary.md over the seeds) and write report.md with the plots lineage_values.png (value vs "
+            "transitions spent, switch points), budget_per_candidate.png and best_value.png; print the "
+            "candidate table."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -253,6 +254,12 @@ def _report(args: argparse.Namespace) -> int:
         path = write_report(d)
         print(f"Report:       {path}")
         print(f"TensorBoard:  tensorboard --logdir {d / 'tb'}")
+    if len(dirs) > 1:
+        from sb3_active.report import write_experiment_summary
+
+        summary = write_experiment_summary(root)
+        if summary is not None:
+            print(f"Summary over seeds: {summary}")
     return 0
 
 

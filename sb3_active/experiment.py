@@ -710,6 +710,12 @@ def run_experiment(
             if best_path is not None:
                 print(f"Chosen policy: {best_path}")
         out.append(paths)
+    if "report" in stages and len(seeds) > 1:
+        from sb3_active.report import write_experiment_summary
+
+        summary = write_experiment_summary(Path(root) / config.name)
+        if summary is not None:
+            print(f"Summary over seeds: {summary}")
     return out
 
 

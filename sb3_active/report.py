@@ -528,3 +528,43 @@ def write_bank_report(
     if print_table:
         _rich_table(f"Replay on {bank_path}", table)
     return path
+
+
+# ---------------------------------------------------------------------------- several seeds
+def write_experiment_summary(experiment_dir: str | os.PathLike[str], print_table: bool = True) -> Path | None:
+    """``summary.md`` over the seeds of one experiment (``<root>/<name>/seed_*``): the policy each seed
+    returned, its value estimate, and the mean ± std over seeds. ``None`` when no seed has run online."""
+    root = Path(experiment_dir)
+    runs = [load_run(d) for d in sorted(root.glob("seed_*")) if (d / "experiment.json").is_file()]
+    rows = []
+    for run in runs:
+        if not run.best:
+            continue
+        lineage = run.best.get("lineage")
+        name = run.names[lineage] if isinstance(lineage, int) and 0 <= lineage < len(run.names) else str(lineage)
+        rows.append(
+            {
+                "seed": run.experiment["seed"],
+                "returned": name,
+                "iteration": run.best.get("iteration", "?"),
+                "value": float(run.best["value"]),
+                "iterations": len(run.history),
+                "report": f"{run.run_dir.name}/report.md",
+            }
+        )
+    if not rows:
+        return None
+    values = np.array([r["value"] for r in rows])
+    table = [{**r, "value": f"{r['value']:.3f}"} for r in rows]
+    lines = [
+        f"# {root.name}: {len(rows)} seeds",
+        "",
+        f"Value estimate of the returned policy: **{values.mean():.3f} ± {values.std():.3f}** (mean ± std over seeds)",
+        "",
+        _markdown_table(table),
+    ]
+    path = root / "summary.md"
+    path.write_text("\n".join(lines))
+    if print_table:
+        _rich_table(f"{root.name}: returned policy per seed (mean {values.mean():.3f} ± {values.std():.3f})", table)
+    return path

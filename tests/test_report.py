@@ -33,9 +33,9 @@ def assert_valid_png(path: Path) -> None:
     assert pixels.std() > 0  # not a blank canvas
 
 
-def make_run_dir(root: Path) -> RunPaths:
+def make_run_dir(root: Path, seed: int = 0, shift: float = 0.0) -> RunPaths:
     """A run directory as `sb3-active run` leaves it (experiment.json, candidates, online history)."""
-    paths = RunPaths(root / "demo" / "seed_0")
+    paths = RunPaths(root / "demo" / f"seed_{seed}")
     names = ["td3bc", "iql", "awac"]
     config = {
         "name": "demo",
@@ -54,14 +54,14 @@ def make_run_dir(root: Path) -> RunPaths:
     }
     paths.root.mkdir(parents=True)
     paths.experiment_file.write_text(
-        json.dumps({"experiment": "demo", "seed": 0, "config_file": "demo.yml", "config": config})
+        json.dumps({"experiment": "demo", "seed": seed, "config_file": "demo.yml", "config": config})
     )
     for n in names:
         paths.candidate_dir(n).mkdir(parents=True)
         paths.candidate_file(n).write_text(json.dumps({"spec": {}, "summary": {"name": n, "seconds": 1.5}}))
     # init (0, 1, 2), then lineage 1 three times, then 2 twice: 10 iterations of 200 transitions
     lineages = [0, 1, 2, 1, 1, 1, 2, 2, 1, 1]
-    values = [-900.0, -700.0, -800.0, -500.0, -400.0, -420.0, -600.0, -650.0, -300.0, -310.0]
+    values = [v + shift for v in (-900.0, -700.0, -800.0, -500.0, -400.0, -420.0, -600.0, -650.0, -300.0, -310.0)]
     history = [
         {"lineage": i, "value": v, "transitions_spent": 200 * (k + 1), "chosen_by": "init" if k < 3 else "score"}
         for k, (i, v) in enumerate(zip(lineages, values))
@@ -126,3 +126,15 @@ def test_report_of_a_non_run_dir_is_a_clear_error(tmp_path: Path):
 
     with pytest.raises(ExperimentError, match="not an sb3-active run directory"):
         write_report(tmp_path)
+
+
+def test_summary_over_seeds(tmp_path: Path):
+    from sb3_active.cli import main
+
+    make_run_dir(tmp_path, seed=0)
+    make_run_dir(tmp_path, seed=1, shift=-100.0)
+    assert main(["report", str(tmp_path / "demo")]) == 0
+    for seed in (0, 1):
+        assert (tmp_path / "demo" / f"seed_{seed}" / "report.md").is_file()
+    text = (tmp_path / "demo" / "summary.md").read_text()
+    assert "2 seeds" in text and "**-350.000 ± 50.000**" in text
