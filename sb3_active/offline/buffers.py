@@ -146,7 +146,10 @@ def shared_offline_tensors(data: OfflineData) -> SharedOfflineTensors:
 
 def check_spaces(data: OfflineData, observation_space: spaces.Space, action_space: spaces.Space) -> None:
     """One clear error if a model's spaces do not match the dataset's."""
-    if not isinstance(observation_space, spaces.Box) or observation_space.shape != data.observation_space.shape:
+    if (
+        not isinstance(observation_space, spaces.Box)
+        or observation_space.shape != data.observation_space.shape
+    ):
         raise DatasetError(
             f"Dataset '{data.dataset_id}' has observations of shape {data.observation_space.shape} but the "
             f"model's observation space is {observation_space}. "
@@ -255,7 +258,7 @@ class OfflineReplayBuffer(ReplayBuffer):
                 "OfflineReplayBuffer cannot normalise with VecNormalize (the offline data is raw). "
                 "Fix: drop VecNormalize and use the model's normalize_observations=True."
             )
-        extras = dict(returns_to_go_gamma=returns_to_go_gamma, next_actions=next_actions)
+        extras = {"returns_to_go_gamma": returns_to_go_gamma, "next_actions": next_actions}
         n_online = self.online_size
         if self.sampling == "online" or (self.offline is None and n_online > 0):
             if n_online == 0:

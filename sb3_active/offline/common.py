@@ -13,7 +13,7 @@ import pathlib
 import time
 from collections import defaultdict
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, Self, TypeVar
 
 import numpy as np
 import torch as th
@@ -114,7 +114,7 @@ class OfflineAlgorithm:
         self.online_fraction = online_fraction
         self.normalize_observations = normalize_observations
         self.actor_learning_rate = actor_learning_rate
-        self.policy_kwargs["normalize_observations"] = normalize_observations
+        self.policy_kwargs = {**self.policy_kwargs, "normalize_observations": normalize_observations}
         if self.replay_buffer_class is None:
             self.replay_buffer_class = OfflineReplayBuffer
         elif not issubclass(self.replay_buffer_class, OfflineReplayBuffer):
@@ -203,7 +203,9 @@ class OfflineAlgorithm:
         return self.lr_schedule if self.actor_lr_schedule is None else self.actor_lr_schedule
 
     # ------------------------------------------------------------------ online training (SB3 loop)
-    def _setup_learn(self, total_timesteps: int, callback: MaybeCallback = None, *args: Any, **kwargs: Any) -> Any:
+    def _setup_learn(
+        self, total_timesteps: int, callback: MaybeCallback = None, *args: Any, **kwargs: Any
+    ) -> Any:
         if self.offline_sampling != "online" and self.offline_data is None:
             raise ValueError(
                 f"{type(self).__name__} fine-tunes with offline_sampling='{self.offline_sampling}' but has no "
@@ -226,14 +228,14 @@ class OfflineAlgorithm:
 
     # ------------------------------------------------------------------ offline pretraining
     def pretrain(
-        self: SelfOffline,
+        self,
         data: DataLike,
         gradient_steps: int,
         callback: MaybeCallback = None,
         progress_bar: bool = False,
         log_interval: int = 1000,
         tb_log_name: str | None = None,
-    ) -> SelfOffline:
+    ) -> Self:
         """Train on the offline dataset only, with the method's offline losses.
 
         :param data: an ``OfflineData`` or a Minari dataset id / path

@@ -127,7 +127,9 @@ class IQL(OfflineAlgorithm, OffPolicyAlgorithm):
         obs, actions = batch.observations, batch.actions
         with th.no_grad():
             q_target = self.critic_target.q_values(obs, actions).amin(dim=0)  # (B, 1)
-            target = batch.rewards + self.gamma * (1.0 - batch.dones) * self.value_net(batch.next_observations)
+            target = batch.rewards + self.gamma * (1.0 - batch.dones) * self.value_net(
+                batch.next_observations
+            )
         critic_loss = td_loss(self.critic.q_values(obs, actions), target)
         v = self.value_net(obs)
         value_loss = expectile_loss(q_target - v, self.expectile)

@@ -29,7 +29,9 @@ from torch import nn
 from sb3_active.offline.networks import EnsembleCritic, GaussianActor, SquashedGaussianActor
 
 
-def default_optimizer_kwargs(optimizer_class: type[th.optim.Optimizer], kwargs: dict[str, Any] | None) -> dict[str, Any]:
+def default_optimizer_kwargs(
+    optimizer_class: type[th.optim.Optimizer], kwargs: dict[str, Any] | None
+) -> dict[str, Any]:
     """Adam defaults to its fused kernel (one kernel for all parameters) unless told otherwise."""
     if kwargs is not None:
         return kwargs
@@ -100,8 +102,10 @@ class OfflineTD3Policy(ObservationNormalizer, TD3Policy):
         share_features_extractor: bool = False,
         critic_layer_norm: bool = False,
         normalize_observations: bool = False,
+        critic_precision: str = "float32",
     ) -> None:
         self.critic_layer_norm = critic_layer_norm  # read by make_critic during TD3Policy._build
+        self.critic_precision = critic_precision
         super().__init__(
             observation_space,
             action_space,
@@ -120,11 +124,15 @@ class OfflineTD3Policy(ObservationNormalizer, TD3Policy):
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> EnsembleCritic:  # type: ignore[override]
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
-        return EnsembleCritic(**critic_kwargs, layer_norm=self.critic_layer_norm).to(self.device)
+        return EnsembleCritic(
+            **critic_kwargs, layer_norm=self.critic_layer_norm, precision=self.critic_precision
+        ).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(critic_layer_norm=self.critic_layer_norm, normalize_observations=self.normalize_observations)
+        data.update(
+            critic_layer_norm=self.critic_layer_norm, normalize_observations=self.normalize_observations
+        )
         return data
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
@@ -160,7 +168,9 @@ class OfflineSACPolicy(ObservationNormalizer, SACPolicy):
         n_critics: int = 2,
         share_features_extractor: bool = False,
         normalize_observations: bool = False,
+        critic_precision: str = "float32",
     ) -> None:
+        self.critic_precision = critic_precision
         super().__init__(
             observation_space,
             action_space,
@@ -187,11 +197,13 @@ class OfflineSACPolicy(ObservationNormalizer, SACPolicy):
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> EnsembleCritic:  # type: ignore[override]
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
-        return EnsembleCritic(**critic_kwargs).to(self.device)
+        return EnsembleCritic(**critic_kwargs, precision=self.critic_precision).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(normalize_observations=self.normalize_observations)
+        data.update(
+            normalize_observations=self.normalize_observations, critic_precision=self.critic_precision
+        )
         return data
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
@@ -205,14 +217,18 @@ class GaussianSACPolicy(OfflineSACPolicy):
     :param log_std_max: upper clamp (AWAC: 0)
     """
 
-    def __init__(self, *args: Any, log_std_min: float = -6.0, log_std_max: float = 0.0, **kwargs: Any) -> None:
+    def __init__(
+        self, *args: Any, log_std_min: float = -6.0, log_std_max: float = 0.0, **kwargs: Any
+    ) -> None:
         self.log_std_min = log_std_min
         self.log_std_max = log_std_max
         super().__init__(*args, **kwargs)
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> GaussianActor:  # type: ignore[override]
         kwargs = self._update_features_extractor(self.net_args, features_extractor)
-        return GaussianActor(**kwargs, log_std_min=self.log_std_min, log_std_max=self.log_std_max).to(self.device)
+        return GaussianActor(**kwargs, log_std_min=self.log_std_min, log_std_max=self.log_std_max).to(
+            self.device
+        )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -254,7 +270,9 @@ class IQLPolicy(ObservationNormalizer, BasePolicy):
         log_std_min: float = -5.0,
         log_std_max: float = 2.0,
         normalize_observations: bool = False,
+        critic_precision: str = "float32",
     ) -> None:
+        self.critic_precision = critic_precision
         super().__init__(
             observation_space,
             action_space,
@@ -279,22 +297,23 @@ class IQLPolicy(ObservationNormalizer, BasePolicy):
 
     def _net_kwargs(self, arch: list[int]) -> dict[str, Any]:
         features_extractor = self.make_features_extractor()
-        return dict(
-            observation_space=self.observation_space,
-            action_space=self.action_space,
-            net_arch=arch,
-            features_extractor=features_extractor,
-            features_dim=features_extractor.features_dim,
-            activation_fn=self.activation_fn,
-            normalize_images=self.normalize_images,
-        )
+        return {
+            "observation_space": self.observation_space,
+            "action_space": self.action_space,
+            "net_arch": arch,
+            "features_extractor": features_extractor,
+            "features_dim": features_extractor.features_dim,
+            "activation_fn": self.activation_fn,
+            "normalize_images": self.normalize_images,
+        }
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.actor = GaussianActor(
             **self._net_kwargs(self.actor_arch), log_std_min=self.log_std_min, log_std_max=self.log_std_max
         )
-        self.critic = EnsembleCritic(**self._net_kwargs(self.critic_arch), n_critics=self.n_critics)
-        self.critic_target = EnsembleCritic(**self._net_kwargs(self.critic_arch), n_critics=self.n_critics)
+        critic_kwargs = {"n_critics": self.n_critics, "precision": self.critic_precision}
+        self.critic = EnsembleCritic(**self._net_kwargs(self.critic_arch), **critic_kwargs)
+        self.critic_target = EnsembleCritic(**self._net_kwargs(self.critic_arch), **critic_kwargs)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.set_training_mode(False)
         obs_dim = int(np.prod(self.observation_space.shape))  # type: ignore[arg-type]
@@ -303,26 +322,29 @@ class IQLPolicy(ObservationNormalizer, BasePolicy):
             self.actor.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
         )
         self.critic.optimizer = self.optimizer_class(  # type: ignore[call-arg]
-            [*self.critic.parameters(), *self.value_net.parameters()], lr=lr_schedule(1), **self.optimizer_kwargs
+            [*self.critic.parameters(), *self.value_net.parameters()],
+            lr=lr_schedule(1),
+            **self.optimizer_kwargs,
         )
         self.to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(
-            dict(
-                net_arch=self.net_arch,
-                activation_fn=self.activation_fn,
-                n_critics=self.n_critics,
-                log_std_min=self.log_std_min,
-                log_std_max=self.log_std_max,
-                normalize_observations=self.normalize_observations,
-                lr_schedule=self._dummy_schedule,
-                optimizer_class=self.optimizer_class,
-                optimizer_kwargs=self.optimizer_kwargs,
-                features_extractor_class=self.features_extractor_class,
-                features_extractor_kwargs=self.features_extractor_kwargs,
-            )
+            {
+                "net_arch": self.net_arch,
+                "activation_fn": self.activation_fn,
+                "n_critics": self.n_critics,
+                "log_std_min": self.log_std_min,
+                "log_std_max": self.log_std_max,
+                "normalize_observations": self.normalize_observations,
+                "critic_precision": self.critic_precision,
+                "lr_schedule": self._dummy_schedule,
+                "optimizer_class": self.optimizer_class,
+                "optimizer_kwargs": self.optimizer_kwargs,
+                "features_extractor_class": self.features_extractor_class,
+                "features_extractor_kwargs": self.features_extractor_kwargs,
+            }
         )
         return data
 

@@ -103,9 +103,13 @@ class ReBRAC(TD3BC):
             _init_setup_model=_init_setup_model,
         )
 
-    def _next_value(self, batch: OfflineReplaySamples, next_actions: th.Tensor, next_q: th.Tensor) -> th.Tensor:
+    def _next_value(
+        self, batch: OfflineReplaySamples, next_actions: th.Tensor, next_q: th.Tensor
+    ) -> th.Tensor:
         assert batch.next_actions is not None and batch.next_action_mask is not None
-        return next_q - rebrac_critic_penalty(next_actions, batch.next_actions, batch.next_action_mask, self.beta_critic)
+        return next_q - rebrac_critic_penalty(
+            next_actions, batch.next_actions, batch.next_action_mask, self.beta_critic
+        )
 
     def _actor_loss(self, batch: OfflineReplaySamples, pi: th.Tensor) -> th.Tensor:
         q_pi = self.critic.q_values(batch.observations, pi, self.critic.q_net.detached_params()).amin(dim=0)

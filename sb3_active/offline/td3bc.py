@@ -105,7 +105,9 @@ class TD3BC(OfflineAlgorithm, TD3):
         super()._setup_model()
         if self.action_noise is None and self.exploration_noise > 0:
             n_actions = self.action_space.shape[-1]  # type: ignore[index]
-            self.action_noise = NormalActionNoise(np.zeros(n_actions), self.exploration_noise * np.ones(n_actions))
+            self.action_noise = NormalActionNoise(
+                np.zeros(n_actions), self.exploration_noise * np.ones(n_actions)
+            )
 
     def _setup_polyak(self) -> None:
         self._polyak_pairs = (
@@ -117,7 +119,9 @@ class TD3BC(OfflineAlgorithm, TD3):
         return [(self.critic.optimizer, self.lr_schedule), (self.actor.optimizer, self._actor_schedule())]
 
     # ------------------------------------------------------------------ hooks (ReBRAC overrides)
-    def _next_value(self, batch: OfflineReplaySamples, next_actions: th.Tensor, next_q: th.Tensor) -> th.Tensor:
+    def _next_value(
+        self, batch: OfflineReplaySamples, next_actions: th.Tensor, next_q: th.Tensor
+    ) -> th.Tensor:
         """``V'`` of the TD target from ``Q'(s', a')`` ``(B, 1)``; TD3+BC: unchanged."""
         return next_q
 
