@@ -19,7 +19,6 @@ from __future__ import annotations
 import functools
 import json
 import os
-import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -725,8 +724,3 @@ def _best_policy_path(paths: RunPaths) -> str | None:
 
     run = load_run(paths.root)
     return run.best_path
-
-
-def clean_online(paths: RunPaths) -> None:
-    """Delete the online stage of a run dir (keeps the pretrained candidates)."""
-    shutil.rmtree(paths.online, ignore_errors=True)

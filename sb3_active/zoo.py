@@ -45,7 +45,6 @@ import os
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import yaml
@@ -818,13 +817,3 @@ def build_model(
     kwargs.setdefault("device", device)
     kwargs.setdefault("verbose", verbose)
     return cls(spec.policy, env, seed=seed, tensorboard_log=tensorboard_log, **kwargs)
-
-
-def describe_candidates(config: ExperimentConfig) -> list[dict[str, Any]]:
-    """One row per candidate: name, algorithm, grid point (for tables)."""
-    return [{"name": c.name, "algo": c.algo, **{k: _format_token(t) for k, t in c.grid_point.items()}} for c in config.candidates]
-
-
-def config_path_for_run(run_dir: str | os.PathLike[str]) -> Path:
-    """Where a run directory keeps the resolved config it was made with."""
-    return Path(run_dir) / "experiment.json"

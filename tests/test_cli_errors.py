@@ -94,3 +94,19 @@ def test_select_before_pretrain(tmp_path: Path, capsys):
     err = capsys.readouterr().err
     assert code == 2
     assert "candidates not pretrained yet: td3bc" in err and "sb3-active pretrain" in err
+
+
+def test_train_recipe_trains_a_behaviour_policy_then_collects(tmp_path: Path):
+    from sb3_active.experiment import ensure_dataset
+    from sb3_active.zoo import load_config
+
+    collect = (
+        "collect: {policy: train, n_steps: 150, action_noise: 0.1, "
+        "train: {algo: sac, steps: 120, hyperparams: {learning_starts: 100, policy_kwargs: 'dict(net_arch=[8])'}}}"
+    )
+    config = load_config(write_config(tmp_path, "test/pendulum/trained-behavior-v0", collect))
+    data = ensure_dataset(config, behavior_dir=tmp_path / "behavior")
+    assert (tmp_path / "behavior" / "behavior_policy.zip").is_file()
+    assert data.n_transitions == 150 and data.env_spec.id == "Pendulum-v1"
+    assert "behavior_policy.zip" in str(data.metadata)
+    assert ensure_dataset(config, behavior_dir=tmp_path / "behavior") is data  # found, not collected again
