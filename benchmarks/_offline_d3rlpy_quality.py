@@ -2,13 +2,13 @@
 
 Usage (the driver does this)::
 
-    python benchmarks/_offline_d3rlpy_quality.py DATASET.npz ALGO STEPS POLICY.pt [CHECKPOINT_STEPS,...]
+    python benchmarks/_offline_d3rlpy_quality.py DATASET.npz ALGO STEPS POLICY_STEM [CHECKPOINT_STEPS,...]
 
 Pretrains d3rlpy 2.8.1's ``ALGO`` (its own defaults) on the transitions in
 ``DATASET.npz`` (written by the driver from the same ``OfflineData`` our
 algorithms train on) for ``STEPS`` gradient steps and saves the greedy policy as
-TorchScript (``algo.save_policy``) at every checkpoint (``POLICY.pt`` gets
-``.<steps>`` appended), so that the project venv can evaluate it on the same env
+TorchScript (``algo.save_policy``) at every checkpoint (``POLICY_STEM`` gets
+``_<steps>.pt`` appended), so that the project venv can evaluate it on the same env
 with the same seeds. Prints one ``@@RESULT {json}`` line with the timing.
 """
 
@@ -49,7 +49,7 @@ def main(dataset_path: str, algo: str, steps: int, policy_path: str, checkpoints
         for _ in range(target - done):
             model.update(dataset.sample_transition_batch(config.batch_size))
         done = target
-        path = f"{policy_path}.{done}"
+        path = f"{policy_path}_{done}.pt"
         model.save_policy(path)
         saved.append({"steps": done, "path": path})
     seconds = time.perf_counter() - t0

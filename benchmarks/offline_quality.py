@@ -143,7 +143,7 @@ def run_reference(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[
             str(npz),
             algo,
             str(args.steps),
-            str(work / f"quality_{slug}_{algo}_d3rlpy.pt"),
+            str(work / f"quality_{slug}_{algo}_d3rlpy"),
             ",".join(map(str, checkpoints)),
         ],
         capture_output=True,

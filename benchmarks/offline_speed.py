@@ -411,9 +411,14 @@ def _summarise(result: dict[str, Any]) -> None:
         for name, side in entry["sides"].items():
             rates = [m["steps_per_second"] for m in side["measurements"]]
             side["median_steps_per_second"] = statistics.median(rates) if rates else None
+            cpu_rates = [m["steps"] / m["cpu_seconds"] for m in side["measurements"] if m["cpu_seconds"] > 0]
+            side["median_steps_per_cpu_second"] = statistics.median(cpu_rates) if cpu_rates else None
             medians[name] = side["median_steps_per_second"]
         ours, theirs = medians.get("ours"), medians.get("d3rlpy")
         entry["ratio_of_medians"] = ours / theirs if ours and theirs else None
+        ours_cpu = entry["sides"].get("ours", {}).get("median_steps_per_cpu_second")
+        theirs_cpu = entry["sides"].get("d3rlpy", {}).get("median_steps_per_cpu_second")
+        entry["cpu_time_ratio"] = ours_cpu / theirs_cpu if ours_cpu and theirs_cpu else None
         paired = [
             a["steps_per_second"] / b["steps_per_second"]
             for a, b in zip(
@@ -454,15 +459,18 @@ def to_markdown(result: dict[str, Any]) -> str:
             f"Synthetic dataset: {s['n_transitions']:,} transitions, obs {s['obs_dim']}, act {s['act_dim']}, seed "
             f"{s['seed']}; networks {'x'.join(map(str, s['hidden']))}; {s['warmup_steps']} warm-up steps + calibration "
             f"excluded; {s['repeats']} repeats of ~{s['seconds_per_measurement']} s per side, sides alternating; "
-            "steps/s = median over repeats; ratio = median of the paired (adjacent in time) ours/d3rlpy ratios."
+            "steps/s = median over repeats; ratio = median of the paired (adjacent in time) ours/d3rlpy ratios; "
+            "'per CPU-second' = ratio of the medians of steps per process CPU-second (less sensitive to other jobs "
+            "with 1 thread; with 2 threads it counts OpenMP spin-waiting too)."
         ),
         "",
         (
-            "| algorithm | batch | d3rlpy steps/s | ours steps/s | ours / d3rlpy | target 2× | GFLOP/step (analytic) "
+            "| algorithm | batch | d3rlpy steps/s | ours steps/s | ours / d3rlpy | target 2× | ours / d3rlpy per CPU-second "
+            "| GFLOP/step (analytic) "
             "| GFLOP/step counted d3rlpy / ours | FLOP bound steps/s | d3rlpy % of bound | ours % of bound "
             "| d3rlpy in issue |"
         ),
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for entry in result["algorithms"].values():
         d3 = entry["sides"].get("d3rlpy", {})
@@ -482,6 +490,7 @@ def to_markdown(result: dict[str, Any]) -> str:
         lines.append(
             f"| {entry['label']} | {entry['batch_size']} | {_fmt(d3.get('median_steps_per_second'))} "
             f"| {_fmt(ours.get('median_steps_per_second'))} | {_fmt(ratio, '.2f')} | {target} "
+            f"| {_fmt(entry.get('cpu_time_ratio'), '.2f')} "
             f"| {entry['analytic_flops_per_step'] / 1e9:.2f} | {counted} | {_fmt(entry.get('bound_steps_per_second'))} "
             f"| {_fmt(frac_d3 and 100 * frac_d3, '.0f')} | {_fmt(frac_ours and 100 * frac_ours, '.0f')} "
             f"| {entry['issue_reference_d3rlpy']} |"
@@ -549,7 +558,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--profile-steps", type=int, default=20)
     parser.add_argument("--suffix", default="", help="result file name suffix, e.g. _1thread")
     parser.add_argument("--notes", default="", help="free text appended to the markdown (Notes section)")
+    parser.add_argument(
+        "--render", default="", help="only re-summarise an existing result JSON and rewrite its .md"
+    )
     args = parser.parse_args(argv)
+    if args.render:
+        path = Path(args.render)
+        result = json.loads(path.read_text())
+        _summarise(result)
+        if args.notes:
+            result["notes"] = args.notes
+        path.write_text(json.dumps(result, indent=1) + "\n")
+        path.with_suffix(".md").write_text(to_markdown(result))
+        return
     result = run(args)
     result["notes"] = args.notes
     RESULTS.mkdir(parents=True, exist_ok=True)
