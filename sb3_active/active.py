@@ -79,6 +79,14 @@ def _build_rule(
     return make_rule(rule, **params)
 
 
+def _spec_json(env: Any) -> str | None:
+    """The env's ``EnvSpec`` as JSON (id, time limit, kwargs, wrappers), if it has a serialisable one."""
+    try:
+        return None if env.spec is None else env.spec.to_json()
+    except (ValueError, TypeError):  # kwargs or wrappers that JSON cannot hold
+        return None
+
+
 class ActiveO2O:
     """Select and fine-tune the best of several SB3 models within a budget of environment transitions.
 
@@ -148,7 +156,9 @@ class ActiveO2O:
         selection_rule = _build_rule(rule, window, rule_kwargs)
         env_factory, eval_factory = resolve_env_factories(env, eval_env, fixed_reset_seed, items)
         protocol = EvaluationProtocol(eval_steps, eval_episodes, deterministic)
-        env_id = self._check_inputs(names, items, train_steps, env_factory, eval_factory, protocol)
+        env_id, env_spec, eval_env_spec = self._check_inputs(
+            names, items, train_steps, env_factory, eval_factory, protocol
+        )
         offline = [offline_data_of(m) for m in items]
         config = {
             "format": RUN_FORMAT,
@@ -166,6 +176,8 @@ class ActiveO2O:
             "pseudo_value_episodes": int(pseudo_value_episodes),
             "fixed_reset_seed": fixed_reset_seed,
             "env_id": env_id,
+            "env_spec": env_spec,
+            "eval_env_spec": eval_env_spec,
             "offline_datasets": [
                 None if d is None else str(getattr(d, "dataset_id", "<in-memory>")) for d in offline
             ],
@@ -233,7 +245,7 @@ class ActiveO2O:
         env_factory: EnvFactory,
         eval_factory: EnvFactory,
         protocol: EvaluationProtocol,
-    ) -> str | None:
+    ) -> tuple[str | None, str | None, str | None]:
         probe = _make_checked(env_factory, "env")
         eval_probe = _make_checked(eval_factory, "eval_env")
         try:
@@ -249,7 +261,11 @@ class ActiveO2O:
                     f"eval_steps >= {limit}, or eval_episodes=.",
                     stacklevel=3,
                 )
-            return None if probe.spec is None else probe.spec.id
+            return (
+                None if probe.spec is None else probe.spec.id,
+                _spec_json(probe),
+                _spec_json(eval_probe),
+            )
         finally:
             probe.close()
             eval_probe.close()

@@ -81,6 +81,8 @@ IDENTITY_KEYS = (
     "pseudo_value_episodes",
     "fixed_reset_seed",
     "env_id",
+    "env_spec",
+    "eval_env_spec",
 )
 
 

@@ -196,6 +196,16 @@ def test_a_complete_run_resumes_to_itself_and_other_runs_are_refused(script, ref
         module.make_selector(run_dir, train_steps=50)
     with pytest.raises(RunDirError, match="fingerprints"):
         module.make_selector(run_dir, seed=7)
+    with pytest.raises(RunDirError, match="env_spec: run dir has"):
+        ActiveO2O(
+            module.make_models(),
+            env=lambda: gym.make("Pendulum-v1", max_episode_steps=40),
+            train_steps=module.TRAIN,
+            eval_steps=module.EVAL,
+            run_dir=run_dir,
+            seed=2,
+            pseudo_value=-1200.0,
+        )
     with pytest.raises(RunDirError, match="no started sb3-active run"):
         ActiveO2O.load(run_dir / "nowhere")
 
