@@ -325,6 +325,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "obs_dim": OBS_DIM,
             "act_dim": ACT_DIM,
             "hidden": list(HIDDEN),
+            "ours_policy_kwargs": args.ours_policy_kwargs or None,
         },
         "load_start": os.getloadavg(),
         "algorithms": {},
@@ -343,8 +344,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         }
         order = list(sides) if i % 2 == 0 else list(reversed(sides))
         for name in order:
+            options = (
+                {"policy_kwargs": json.loads(args.ours_policy_kwargs)} if args.ours_policy_kwargs else {}
+            )
             reply = sides[name].ask(
-                cmd="prepare", algo=algo, warmup_steps=args.warmup, calibrate_seconds=min(1.0, args.seconds)
+                cmd="prepare",
+                algo=algo,
+                warmup_steps=args.warmup,
+                calibrate_seconds=min(1.0, args.seconds),
+                options=options if name == "ours" else {},
             )
             side: dict[str, Any] = {"prepare": reply, "measurements": []}
             if reply.get("ok"):
@@ -472,6 +480,14 @@ def to_markdown(result: dict[str, Any]) -> str:
         ),
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    if s.get("ours_policy_kwargs"):
+        lines[-2:-2] = [
+            (
+                f"**Ours with non-default `policy_kwargs={s['ours_policy_kwargs']}`** (the FLOP bound below is the "
+                "float32 one)."
+            ),
+            "",
+        ]
     for entry in result["algorithms"].values():
         d3 = entry["sides"].get("d3rlpy", {})
         ours = entry["sides"].get("ours", {})
@@ -556,6 +572,11 @@ def main(argv: list[str] | None = None) -> None:
         "--profile", default="", help="comma-separated algorithms to torch.profile on both sides"
     )
     parser.add_argument("--profile-steps", type=int, default=20)
+    parser.add_argument(
+        "--ours-policy-kwargs",
+        default="",
+        help='JSON policy_kwargs for our models, e.g. \'{"critic_precision": "bfloat16"}\' (default: none)',
+    )
     parser.add_argument("--suffix", default="", help="result file name suffix, e.g. _1thread")
     parser.add_argument("--notes", default="", help="free text appended to the markdown (Notes section)")
     parser.add_argument(
