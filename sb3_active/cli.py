@@ -28,7 +28,7 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--run-dir",
         default="runs",
-        help="root of the run directories; seed s of experiment NAME goes to RUN_DIR/NAME/seed_s",
+        help="root of the run directories; seed s of experiment NAME goes to RUN_DIR/NAME/seed_s (default: runs)",
     )
     p.add_argument(
         "--seed",
@@ -45,7 +45,7 @@ def _add_parallel_args(p: argparse.ArgumentParser) -> None:
         "--backend",
         choices=("local", "ray"),
         default="local",
-        help="where independent jobs (one per candidate) run: local worker processes or a Ray cluster",
+        help="where independent jobs (one per candidate) run: local worker processes (default) or a Ray cluster",
     )
     p.add_argument(
         "--workers",
@@ -106,7 +106,6 @@ def build_parser() -> argparse.ArgumentParser:
             "policy are."
         ),
         epilog=_EPILOG,
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     _add_config_args(p)
     _add_parallel_args(p)
@@ -121,7 +120,6 @@ def build_parser() -> argparse.ArgumentParser:
             "in the run directory, one parallel job per candidate."
         ),
         epilog=_EPILOG,
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     _add_config_args(p)
     _add_parallel_args(p)
@@ -136,7 +134,6 @@ def build_parser() -> argparse.ArgumentParser:
             "directory and run (or resume) ActiveO2O with the config's rule and budget, then write the report."
         ),
         epilog=_EPILOG,
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     _add_config_args(p)
     p.set_defaults(func=_run, stages=("select", "report"), backend="local", workers=None, ray_address=None,
@@ -151,7 +148,6 @@ def build_parser() -> argparse.ArgumentParser:
             "transitions spent, switch points), budget_per_candidate.png and best_value.png; print the "
             "candidate table."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("run_dir", help="a seed folder written by `sb3-active run`, or the experiment folder above it")
     p.set_defaults(func=_report)
@@ -166,7 +162,6 @@ def build_parser() -> argparse.ArgumentParser:
             "RUN_DIR/NAME/seed_s/bank/bank.json; replay rules on it with `sb3-active replay`."
         ),
         epilog=_EPILOG,
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     _add_config_args(p)
     _add_parallel_args(p)
@@ -181,16 +176,15 @@ def build_parser() -> argparse.ArgumentParser:
             "Replay each rule exactly on a curve bank (no training: the lineages are independent) and write "
             "bank_report.md, bank_scores.png, bank_curves.png and replay.json next to the bank (or in --out)."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("bank", help="bank.json written by `sb3-active bank`")
     p.add_argument(
         "--rules",
         nargs="+",
         default=["active", "ucb", "fta", "fts", "best", "random"],
-        help="rules to replay (names of sb3_active.strategies.RULES)",
+        help="rules to replay, names of sb3_active.strategies.RULES (default: active ucb fta fts best random)",
     )
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="replay seeds of the rules' RNG")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="replay seeds of the rules' RNG (default: 0 1 2 3 4)")
     p.add_argument("--out", default=None, help="output folder (default: the bank's folder)")
     p.set_defaults(func=_replay)
 
