@@ -178,11 +178,15 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     p.add_argument("bank", help="bank.json written by `sb3-active bank`")
+    from sb3_active.strategies import RULES
+
     p.add_argument(
         "--rules",
         nargs="+",
-        default=["active", "ucb", "fta", "fts", "best", "random"],
-        help="rules to replay, names of sb3_active.strategies.RULES (default: active ucb fta fts best random)",
+        default=list(RULES),
+        choices=list(RULES),
+        metavar="RULE",
+        help=f"rules to replay (default: all of them: {' '.join(RULES)})",
     )
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="replay seeds of the rules' RNG (default: 0 1 2 3 4)")
     p.add_argument("--out", default=None, help="output folder (default: the bank's folder)")
