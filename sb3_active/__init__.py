@@ -35,9 +35,38 @@ _EXPORTS: dict[str, str] = {
     "replay": "sb3_active.bank",
     # online stage
     "ActiveO2O": "sb3_active.active",
+    "record_lineage": "sb3_active.active",
+    "record_curve_bank": "sb3_active.active",
+    "BudgetCallback": "sb3_active.callbacks",
+    "LineageTensorBoardCallback": "sb3_active.callbacks",
 }
 
-__all__ = ["__version__", *_EXPORTS]
+__all__ = [  # noqa: RUF022 - grouped by layer, like _EXPORTS
+    "__version__",
+    "OfflineData",
+    "load_dataset",
+    "collect",
+    "random_policy_value",
+    "fill_replay_buffer",
+    "make_env",
+    "TD3BC",
+    "ReBRAC",
+    "IQL",
+    "CQL",
+    "CalQL",
+    "AWAC",
+    "pretrain",
+    "forecast",
+    "make_rule",
+    "CurveBank",
+    "replay",
+    "ActiveO2O",
+    "record_lineage",
+    "record_curve_bank",
+    "BudgetCallback",
+    "LineageTensorBoardCallback",
+]
+assert set(__all__) == {"__version__", *_EXPORTS}
 
 
 def __getattr__(name: str) -> Any:

@@ -201,10 +201,9 @@ def collect(
     def policy_input(obs: Any) -> np.ndarray:
         return spaces.flatten(env.observation_space, obs) if flatten else np.asarray(obs)
 
-    from minari.data_collector import EpisodeBuffer
-
     # Batch-1 inference: one torch thread is ~15x faster than several when cores are shared.
     import torch
+    from minari.data_collector import EpisodeBuffer
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
