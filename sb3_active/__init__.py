@@ -66,7 +66,6 @@ __all__ = [  # noqa: RUF022 - grouped by layer, like _EXPORTS
     "BudgetCallback",
     "LineageTensorBoardCallback",
 ]
-assert set(__all__) == {"__version__", *_EXPORTS}
 
 
 def __getattr__(name: str) -> Any:
