@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import statistics
 from typing import Any, ClassVar
 
 import numpy as np
@@ -31,6 +32,8 @@ from sb3_active.forecast import Forecast, forecast, forecast_horizon
 
 __all__ = [
     "RULES",
+    "ActiveCommitRule",
+    "ActiveHedgeRule",
     "ActiveRule",
     "BestRule",
     "FineTuneAllRule",
@@ -40,7 +43,9 @@ __all__ = [
     "SelectionState",
     "UCBRule",
     "check_budget",
+    "improvement_evidence",
     "make_rule",
+    "pooled_noise",
 ]
 
 _STATE_VERSION = 1
@@ -363,6 +368,120 @@ class UCBRule(_ForecastRule):
         return [-u for u in ucb]  # lowest score = highest bound
 
 
+def pooled_noise(values: list[list[float]], min_differences: int = 5) -> float:
+    """Robust iteration-to-iteration noise scale pooled over lineages.
+
+    1.4826 / √2 × the median absolute deviation of every lineage's successive differences
+    ``v_{t+1} − v_t`` (the standard deviation for Gaussian noise; a minority of very noisy or
+    jumping lineages does not move it). ``inf`` (nothing is significant yet) with fewer than
+    ``min_differences`` differences: the median absolute deviation of one or two numbers is
+    often ~0 and would make any wiggle look like an improvement.
+    """
+    diffs = [v[k + 1] - v[k] for v in values for k in range(len(v) - 1)]
+    if len(diffs) < min_differences:
+        return math.inf
+    center = statistics.median(diffs)
+    return 1.4826 * statistics.median(abs(d - center) for d in diffs) / math.sqrt(2.0)
+
+
+def improvement_evidence(values: list[float], noise: float) -> float:
+    """How clearly a lineage has improved on its own start, in units of the noise.
+
+    ``z = (max_t v_t − v_1) / noise`` over its fine-tuned estimates ``v_1, v_2, …`` (0 with
+    fewer than two estimates or no gain). ``noise`` is floored at ``1e-6 ×`` the range of the
+    values, so a noiseless rise gives a huge ``z``, never a division error.
+    """
+    if len(values) < 2:
+        return 0.0
+    gain = max(values) - values[0]
+    if gain <= 0.0:
+        return 0.0
+    return gain / max(noise, 1e-6 * (max(values) - min(values)))
+
+
+class ActiveCommitRule(ActiveRule):
+    """active_commit: ``active``, except that it stops touring while no lineage shows any improvement.
+
+    The paper's admitted weakness (SPEC §3): when every lineage is still in a long warm-up,
+    ``active``'s criterion ``(v* − ṽ)/s̃`` prefers whichever lineages are noisiest or creep up
+    by tiny amounts, so it spreads the budget over many candidates and none of them gets deep
+    enough to leave its warm-up. On curves, the warm-up regime is visible as *no lineage being
+    above its own start by more than the noise*: :func:`improvement_evidence` ``z_i < evidence``
+    for every lineage, with the noise pooled over lineages (:func:`pooled_noise`; a per-lineage
+    estimate from a handful of points is too unreliable). In that regime the end of a warm-up cannot be predicted from the values
+    (flat is flat), so what helps is depth: this rule then gives a share ``share`` of the
+    iterations to a fixed *shortlist* of ``shortlist`` lineages, drawn once from the state's RNG
+    (``state.memo["commit_shortlist"]``) and fine-tuned in alternation (fewest iterations
+    first) — the "consistent risk-taking" the paper suggests — and the other iterations go to
+    ``active``'s own choice, which keeps the exploration needed to tell candidates apart. As soon
+    as any lineage shows improvement beyond its noise (``z_i ≥ evidence``; typically a
+    shortlisted lineage leaving its warm-up), every choice is ``active``'s again. The
+    initialisation (one iteration per candidate, index order) is ``active``'s.
+
+    Defaults: ``shortlist=2, share=1.0`` (full commitment while nothing improves). See
+    :class:`ActiveHedgeRule` for the half-share variant.
+
+    :param window: window ``w`` of the local-linear forecast (≥ 3)
+    :param evidence: threshold on ``z`` above which a lineage counts as improving (> 0)
+    :param shortlist: number of lineages that get the committed iterations (≥ 1)
+    :param share: fraction of the iterations without improvement that go to the shortlist, in (0, 1]
+    """
+
+    name = "active_commit"
+
+    def __init__(
+        self, window: int = 3, evidence: float = 5.0, shortlist: int = 2, share: float = 1.0
+    ) -> None:
+        super().__init__(window)
+        if not math.isfinite(float(evidence)) or evidence <= 0:
+            raise ValueError(f"evidence must be a finite number > 0, got {evidence!r}.")
+        if isinstance(shortlist, bool) or int(shortlist) != shortlist or shortlist < 1:
+            raise ValueError(f"shortlist must be an integer >= 1, got {shortlist!r}.")
+        if not 0.0 < float(share) <= 1.0:
+            raise ValueError(f"share must be in (0, 1], got {share!r}.")
+        self.evidence = float(evidence)
+        self.shortlist = int(shortlist)
+        self.share = float(share)
+
+    def select(self, state: SelectionState) -> int | None:
+        choice = super().select(state)
+        if choice is None or self.last_info["chosen_by"] != "score":
+            return choice
+        noise = pooled_noise(state.values)
+        evidence = [improvement_evidence(v, noise) for v in state.values]
+        self.last_info["evidence"] = evidence
+        if max(evidence) >= self.evidence:
+            return choice
+        memo = state.memo
+        if "commit_shortlist" not in memo:
+            order = state.rng.permutation(state.n_lineages)[: self.shortlist]
+            memo["commit_shortlist"] = [int(i) for i in order]
+        memo["commit_stalled"] = memo.get("commit_stalled", 0) + 1  # choices made while nothing improves
+        given = memo.get("commit_given", 0)
+        if given >= self.share * memo["commit_stalled"]:
+            return choice  # active's turn
+        memo["commit_given"] = given + 1
+        shortlist = memo["commit_shortlist"]
+        self.last_info["chosen_by"] = "commit"
+        return min(shortlist, key=lambda i: (len(state.values[i]), shortlist.index(i)))
+
+
+class ActiveHedgeRule(ActiveCommitRule):
+    """active_hedge: :class:`ActiveCommitRule` with ``shortlist=1, share=0.5``.
+
+    While no lineage shows improvement, every other iteration deepens one lineage drawn at
+    random (insurance against a long warm-up); the others are ``active``'s choice. Cheaper
+    than full commitment when some lineage is about to improve, less deep when none is.
+    """
+
+    name = "active_hedge"
+
+    def __init__(
+        self, window: int = 3, evidence: float = 5.0, shortlist: int = 1, share: float = 0.5
+    ) -> None:
+        super().__init__(window, evidence, shortlist, share)
+
+
 class FineTuneAllRule(SelectionRule):
     """fta (fine-tune all): the budget split equally, round-robin in index order, over every
     lineage; return the best estimate overall."""
@@ -447,7 +566,17 @@ class RandomRule(SelectionRule):
 
 #: Every rule by name, as configs spell it (``rule: active``).
 RULES: dict[str, type[SelectionRule]] = {
-    cls.name: cls for cls in (ActiveRule, UCBRule, FineTuneAllRule, FineTuneSingleRule, BestRule, RandomRule)
+    cls.name: cls
+    for cls in (
+        ActiveRule,
+        UCBRule,
+        ActiveCommitRule,
+        ActiveHedgeRule,
+        FineTuneAllRule,
+        FineTuneSingleRule,
+        BestRule,
+        RandomRule,
+    )
 }
 
 

@@ -74,7 +74,7 @@ class CurveParams:
     top: tuple[float, float] = (40.0, 90.0)
     warmup_top: tuple[float, float] = (60.0, 100.0)
     tau: tuple[float, float] = (0.05, 0.4)
-    warmup_length: tuple[float, float] = (0.15, 0.6)
+    warmup_length: tuple[float, float] = (0.1, 0.4)
     peak: tuple[float, float] = (0.1, 0.5)
     noise: tuple[float, float] = (1.0, 4.0)
     volatile_noise: tuple[float, float] = (8.0, 20.0)

@@ -14,7 +14,9 @@ from sb3_active.strategies import (
     ActiveRule,
     SelectionRule,
     SelectionState,
+    improvement_evidence,
     make_rule,
+    pooled_noise,
 )
 
 
@@ -251,7 +253,7 @@ def test_returned_without_any_evaluation_raises() -> None:
 
 
 def test_registry_and_make_rule() -> None:
-    assert {"active", "ucb", "fta", "fts", "best", "random"} <= set(RULES)
+    assert {"active", "ucb", "fta", "fts", "best", "random", "active_commit", "active_hedge"} <= set(RULES)
     rule = make_rule("Active", window=5)
     assert isinstance(rule, ActiveRule) and rule.window == 5 and rule.name == "active"
     assert make_rule(rule) is rule
@@ -277,3 +279,106 @@ def test_registry_and_make_rule() -> None:
 def test_make_rule_errors(name: str, params: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         make_rule(name, **params)
+
+
+# --------------------------------------------------------------------- our rules
+
+
+def warmup_curves(k: int = 8, n: int = 60, warmup: int = 20, seed: int = 0) -> np.ndarray:
+    """Every lineage flat (noise 1) for `warmup` iterations, then a rise by 80: the paper's limitation."""
+    rng = np.random.default_rng(seed)
+    j = np.arange(n + 1)
+    rise = np.where(j > warmup, 80.0 * (1.0 - np.exp(-(j - warmup) / 5.0)), 0.0)
+    return rng.uniform(10, 20, size=(k, 1)) + rise + rng.normal(0.0, 1.0, size=(k, n + 1))
+
+
+def test_improvement_evidence_and_pooled_noise() -> None:
+    assert pooled_noise([[], [1.0]]) == math.inf and pooled_noise([[1.0, 2.0, 4.0]]) == math.inf
+    rng = np.random.default_rng(0)
+    flat = [list(10 + rng.normal(0, 2.0, size=40)) for _ in range(5)]
+    noise = pooled_noise(flat)
+    assert 1.4 < noise < 2.6  # recovers the noise's standard deviation
+    assert max(improvement_evidence(v, noise) for v in flat) < 5.0
+    assert improvement_evidence([1.0], noise) == 0.0
+    assert improvement_evidence([5.0, 4.0, 3.0], noise) == 0.0  # no gain
+    assert improvement_evidence([1.0, 2.0, 30.0], noise) > 5.0
+    # noiseless and constant inputs: no division error, no NaN
+    assert improvement_evidence([1.0, 2.0, 3.0], 0.0) == pytest.approx(2.0 / 2e-6)
+    assert improvement_evidence([3.0, 3.0, 3.0], 0.0) == 0.0
+
+
+def test_active_commit_deepens_a_shortlist_while_nothing_improves() -> None:
+    curves = warmup_curves()
+    rule = make_rule("active_commit")
+    state = SelectionState(8, 60, pseudo_value=0.0, seed=1)
+    choices, reasons = [], []
+    while state.iterations_spent < state.n_iterations and (i := rule.select(state)) is not None:
+        choices.append(i)
+        reasons.append(rule.last_info["chosen_by"])
+        state.record(i, curves[i, len(state.values[i]) + 1])
+    shortlist = state.memo["commit_shortlist"]
+    assert len(shortlist) == 2 and reasons[:8] == ["init"] * 8 and choices[:8] == list(range(8))
+    first_commit = reasons.index("commit")
+    assert first_commit == 8
+    committed = [c for c, r in zip(choices, reasons) if r == "commit"]
+    assert set(committed) == set(shortlist)
+    # the shortlist gets deep enough to leave the warm-up; active itself never does on these curves
+    assert max(len(state.values[i]) for i in shortlist) > 20
+    returned = rule.returned(state)
+    assert curves[returned] > 60
+    active_state, _ = run_loop(make_rule("active"), curves, 60, seed=1)
+    assert max(len(v) for v in active_state.values) <= 20
+    assert active_state.best[0] < 30
+    # once a lineage improves beyond the noise, the choices are active's again
+    after = reasons[max(k for k, r in enumerate(reasons) if r == "commit") + 1 :]
+    assert after and set(after) == {"score"}
+
+
+def test_active_commit_is_active_when_a_lineage_improves() -> None:
+    curves = random_curves(5, 30, seed=8)
+    curves[2] = np.linspace(0.0, 300.0, 31)  # a clear riser from its second estimate on
+    rule = make_rule("active_commit")
+    state = SelectionState(5, 30, pseudo_value=0.0)
+    reasons = []
+    while state.iterations_spent < state.n_iterations and (i := rule.select(state)) is not None:
+        reasons.append(rule.last_info["chosen_by"])
+        if reasons[-1] == "score":  # the choice is exactly active's
+            assert i == _first_argmin_of(rule.last_info["score"])
+        state.record(i, curves[i, len(state.values[i]) + 1])
+    # nothing counts as an improvement until the pooled noise rests on 5 differences
+    assert reasons[:5] == ["init"] * 5 and reasons.count("commit") <= 5
+    assert reasons[-20:] == ["score"] * 20 and len(state.values[2]) > 15
+
+
+def _first_argmin_of(scores: list[float]) -> int:
+    return min(range(len(scores)), key=lambda i: (scores[i], i))
+
+
+def test_active_hedge_alternates_while_nothing_improves() -> None:
+    curves = warmup_curves(k=6, n=40, warmup=30, seed=2)
+    rule = make_rule("active_hedge")
+    state = SelectionState(6, 40, pseudo_value=0.0, seed=0)
+    reasons = []
+    while state.iterations_spent < 20 and (i := rule.select(state)) is not None:
+        reasons.append(rule.last_info["chosen_by"])
+        state.record(i, curves[i, len(state.values[i]) + 1])
+    assert reasons[:6] == ["init"] * 6
+    stalled = reasons[6:]
+    assert stalled[0::2] == ["commit"] * len(stalled[0::2])
+    assert set(stalled[1::2]) == {"score"}
+    assert len(state.memo["commit_shortlist"]) == 1
+    assert make_rule("active_hedge").get_params() == {
+        "window": 3,
+        "evidence": 5.0,
+        "shortlist": 1,
+        "share": 0.5,
+    }
+
+
+@pytest.mark.parametrize(
+    "params, match",
+    [({"evidence": 0.0}, "evidence"), ({"shortlist": 0}, "shortlist"), ({"share": 1.5}, "share")],
+)
+def test_active_commit_parameters(params: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        make_rule("active_commit", **params)
