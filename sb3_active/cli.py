@@ -167,6 +167,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_parallel_args(p)
     _add_dataset_args(p)
     p.add_argument("--n-iterations", type=int, default=None, help="iterations per lineage (default: the budget's N)")
+    p.add_argument(
+        "--true-eval-episodes",
+        type=int,
+        default=None,
+        metavar="E",
+        help="also record a more accurate value of every policy over E episodes (the bank's true values, used "
+        "for scoring; for stochastic starts, fixed_reset_seed: null)",
+    )
     p.set_defaults(func=_bank)
 
     p = sub.add_parser(
@@ -286,6 +294,7 @@ def _bank(args: argparse.Namespace) -> int:
             workers=args.workers,
             address=args.ray_address,
             n_iterations=args.n_iterations,
+            true_eval_episodes=args.true_eval_episodes,
             progress_bar=not args.no_progress,
         )
         print(f"Curve bank:   {bank}")

@@ -507,6 +507,7 @@ def record_lineage_job(
     n_iterations: int,
     out_path: str,
     tensorboard_log: str | None = None,
+    true_eval_episodes: int | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Job: fine-tune one pretrained candidate alone for ``n_iterations`` and record its values.
@@ -540,12 +541,14 @@ def record_lineage_job(
         name=candidate.name,
         tensorboard_log=tensorboard_log,
         callbacks=() if callback is None else (callback,),
+        true_eval_episodes=true_eval_episodes,
     )
     record = {
         "name": candidate.name,
         "index": index,
         "seed": seed,
         "n_iterations": n_iterations,
+        "true_eval_episodes": true_eval_episodes,
         "seconds": time.perf_counter() - start,
         **_lineage_record(result),
     }
@@ -574,9 +577,14 @@ def record_bank(
     workers: int | None = None,
     address: str | None = None,
     n_iterations: int | None = None,
+    true_eval_episodes: int | None = None,
     progress_bar: bool = True,
 ) -> Path:
     """Record a curve bank: every candidate fine-tuned alone for N iterations (resumable, parallel).
+
+    :param true_eval_episodes: also record, for every policy, a more accurate value over this many
+        episodes (the bank's ``true_values``, used for scoring; SPEC §6 stochastic mode). These
+        evaluations are not charged to any budget.
 
     :return: path of ``bank.json``
     """
@@ -592,7 +600,8 @@ def record_bank(
         out = paths.bank / f"lineage_{i:03d}.json"
         if out.is_file():
             rec = json.loads(out.read_text())
-            if rec.get("name") == candidate.name and rec.get("n_iterations") == n and rec.get("seed") == seed:
+            same = (rec.get("name"), rec.get("n_iterations"), rec.get("seed"), rec.get("true_eval_episodes"))
+            if same == (candidate.name, n, seed, true_eval_episodes):
                 records[i] = rec
                 continue
         jobs.append(
@@ -608,6 +617,7 @@ def record_bank(
                     "n_iterations": n,
                     "out_path": str(out),
                     "tensorboard_log": str(paths.tensorboard / "bank"),
+                    "true_eval_episodes": true_eval_episodes,
                 },
             )
         )
@@ -638,7 +648,7 @@ def record_bank(
     pseudo_value = config.pseudo_value
     if pseudo_value is None:  # measured exactly as the live ActiveO2O run measures it
         pseudo_value = measure_pseudo_value(env_factories(data, config.fixed_reset_seed)[1], 10, int(seed))
-    has_true = all("true_values" in r for r in records)  # type: ignore[operator]
+    has_true = all(r.get("true_values") is not None for r in records)  # type: ignore[union-attr]
     bank = CurveBank(
         values=[r["values"] for r in records],  # type: ignore[index]
         true_values=[r["true_values"] for r in records] if has_true else None,  # type: ignore[index]

@@ -172,3 +172,8 @@ def test_bank_then_replay_matches_the_live_run(tiny_config: Path, capsys, monkey
         outcome = replay("active", bank, seed=0)
         assert outcome.choices == [h["lineage"] for h in history]
         assert outcome.estimate == max(h["value"] for h in history)
+    # a bank with separate, more accurate "true" values for scoring (stochastic mode)
+    assert main(["bank", str(tiny_config), "--run-dir", "local", "--workers", "0", "--no-progress",
+                 "--n-iterations", "1", "--true-eval-episodes", "1"]) == 0
+    bank = CurveBank.load(bank_file)
+    assert bank.values.shape == (2, 2) and bank.true_values is not None and bank.true_values.shape == (2, 2)
