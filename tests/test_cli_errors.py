@@ -1,7 +1,9 @@
-"""Mistakes a user can make with `sb3-active run`: one clear message, exit 2, nothing trained."""
+"""`sb3-active run/pretrain/select` in this process: user mistakes give one clear message, exit 2 and
+nothing trained; the dataset recipes; the offline and online stages run separately."""
 
 from __future__ import annotations
 
+import json
 import textwrap
 from pathlib import Path
 
@@ -110,3 +112,22 @@ def test_train_recipe_trains_a_behaviour_policy_then_collects(tmp_path: Path):
     assert data.n_transitions == 150 and data.env_spec.id == "Pendulum-v1"
     assert "behavior_policy.zip" in str(data.metadata)
     assert ensure_dataset(config, behavior_dir=tmp_path / "behavior") is data  # found, not collected again
+
+
+def test_pretrain_then_select(tmp_path: Path, capsys):
+    from sb3_active.data import collect, dataset_exists
+
+    if not dataset_exists("test/pendulum/other-env-v0"):
+        collect("Pendulum-v1", "random", n_steps=50, dataset_id="test/pendulum/other-env-v0")
+    path = write_config(tmp_path, "test/pendulum/other-env-v0")
+    text = path.read_text().replace("budget: 400", "budget: 600\n  pseudo_value: -1200.0")
+    path.write_text(text.replace("eval_steps: 100", "eval_steps: 200"))
+    runs = str(tmp_path / "runs")
+    assert main(["pretrain", str(path), "--run-dir", runs, "--workers", "0", "--no-progress"]) == 0
+    seed_dir = tmp_path / "runs" / "exp" / "seed_0"
+    assert (seed_dir / "candidates" / "td3bc" / "model.zip").is_file()
+    assert not (seed_dir / "online").exists() and "Report:" not in capsys.readouterr().out
+    assert main(["select", str(path), "--run-dir", runs, "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert "Pretraining" not in captured.err and "Report:" in captured.out
+    assert len(json.loads((seed_dir / "online" / "history.json").read_text())) == 2
