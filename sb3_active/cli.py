@@ -328,13 +328,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     from sb3_active.zoo import ConfigError
 
     user_errors: tuple[type[BaseException], ...] = (ConfigError, FileNotFoundError)
-    try:
-        from sb3_active.data import DatasetError
-        from sb3_active.experiment import ExperimentError
+    from sb3_active.data import DatasetError
+    from sb3_active.experiment import ExperimentError
+    from sb3_active.parallel import JobError
 
-        user_errors += (DatasetError, ExperimentError)
-    except ImportError:  # pragma: no cover
-        pass
+    # JobError carries the failing worker's own traceback in its message
+    user_errors += (DatasetError, ExperimentError, JobError)
+    if args.command in ("run", "select", "bank"):
+        from sb3_active.lineage import LineageError
+        from sb3_active.manager import RunDirError
+
+        user_errors += (LineageError, RunDirError)
     try:
         return int(args.func(args) or 0)
     except user_errors as exc:

@@ -46,7 +46,9 @@ __all__ = [
 #: config keys that decide what pretraining produces (a run dir with other values is refused)
 PRETRAIN_KEYS = ("env_id", "dataset", "candidates", "device")
 #: config keys that decide the online stage (a finished stage with other values is refused)
-ONLINE_KEYS = ("train_steps", "eval_steps", "eval_episodes", "rule", "rule_kwargs", "fixed_reset_seed", "pseudo_value")
+ONLINE_KEYS = (
+    "budget", "train_steps", "eval_steps", "eval_episodes", "rule", "rule_kwargs", "fixed_reset_seed", "pseudo_value"
+)
 
 
 class ExperimentError(RuntimeError):
@@ -136,12 +138,6 @@ def prepare_run_dir(config: ExperimentConfig, paths: RunPaths, seed: int) -> Non
                 f"Run directory {paths.root} was made by another config (env, dataset or candidates differ "
                 f"from '{config.name}' in {config.path}). Fix: use another --run-dir or experiment name, "
                 "or delete that directory."
-            )
-        if old.get("online_fingerprint") != record["online_fingerprint"] and paths.online.exists():
-            raise ExperimentError(
-                f"Run directory {paths.root} holds an online stage run with other settings "
-                f"({', '.join(ONLINE_KEYS)}). Fix: use another --run-dir, or delete {paths.online} "
-                "to select again with the new settings (the pretrained candidates are kept)."
             )
     paths.root.mkdir(parents=True, exist_ok=True)
     _write_json(paths.experiment_file, record)
@@ -483,11 +479,23 @@ def select(
     """Run (or resume) the online stage with ``ActiveO2O``; returns the selector."""
     from sb3_active.active import ActiveO2O
 
+    settings = {k: config.to_dict()[k] for k in ONLINE_KEYS}
+    settings_file = paths.root / "online_settings.json"
     if (paths.online / "state.json").is_file():
+        before = json.loads(settings_file.read_text()) if settings_file.is_file() else settings
+        changed = [f"{k}: {before.get(k)!r} -> {settings[k]!r}" for k in ONLINE_KEYS if before.get(k) != settings[k]]
+        if changed:
+            raise ExperimentError(
+                f"Run directory {paths.root} holds an online stage started with other settings ({'; '.join(changed)}); "
+                "a started online stage cannot change them (the forecast horizons depend on the budget). "
+                f"Fix: restore them in {config.path}, use another --run-dir, or delete {paths.online} to select "
+                "again (the pretrained candidates are kept)."
+            )
         selector = ActiveO2O.load(str(paths.online), offline_data=data)
         _say(f"Resuming the online stage in {paths.online}")
     else:
         models = load_pretrained(config, paths, data)
+        _write_json(settings_file, settings)
         selector = ActiveO2O(models, **_selector_kwargs(config, seed, paths, data))
     _say(
         f"Online stage: rule '{config.rule}', budget {config.budget} transitions = {config.n_iterations} "

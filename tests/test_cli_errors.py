@@ -131,3 +131,8 @@ def test_pretrain_then_select(tmp_path: Path, capsys):
     captured = capsys.readouterr()
     assert "Pretraining" not in captured.err and "Report:" in captured.out
     assert len(json.loads((seed_dir / "online" / "history.json").read_text())) == 2
+    # a started online stage refuses other settings with a message naming them
+    path.write_text(path.read_text().replace("budget: 600", "budget: 900"))
+    assert main(["select", str(path), "--run-dir", runs, "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "budget: 600 -> 900" in err and "delete" in err and "Traceback" not in err
