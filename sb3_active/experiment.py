@@ -5,6 +5,7 @@ One experiment seed ``s`` lives in its own run directory ``<root>/<name>/seed_<s
     experiment.json          the resolved config and its fingerprints (a run dir made by
                              another config is refused)
     candidates/<name>/       model.zip (pretrained π⁰) + candidate.json (spec, seed, time)
+    online_settings.json     budget, step counts, rule... the online stage was started with
     online/                  ActiveO2O's run dir (state, history, lineages, best policy)
     tb/                      TensorBoard logs (pretraining and online, one folder per lineage)
     bank/                    curve-bank recording: one JSON per lineage (resumable), bank.json
