@@ -408,8 +408,9 @@ class ActiveCommitRule(ActiveRule):
     enough to leave its warm-up. On curves, the warm-up regime is visible as *no lineage being
     above its own start by more than the noise*: :func:`improvement_evidence` ``z_i < evidence``
     for every lineage, with the noise pooled over lineages (:func:`pooled_noise`; a per-lineage
-    estimate from a handful of points is too unreliable). In that regime the end of a warm-up cannot be predicted from the values
-    (flat is flat), so what helps is depth: this rule then gives a share ``share`` of the
+    estimate from a handful of points is too unreliable, and until 5 differences exist nothing
+    counts as an improvement). In that regime the end of a warm-up cannot be predicted from the
+    values (flat is flat), so what helps is depth: this rule then gives a share ``share`` of the
     iterations to a fixed *shortlist* of ``shortlist`` lineages, drawn once from the state's RNG
     (``state.memo["commit_shortlist"]``) and fine-tuned in alternation (fewest iterations
     first) — the "consistent risk-taking" the paper suggests — and the other iterations go to
@@ -420,6 +421,11 @@ class ActiveCommitRule(ActiveRule):
 
     Defaults: ``shortlist=2, share=1.0`` (full commitment while nothing improves). See
     :class:`ActiveHedgeRule` for the half-share variant.
+
+    Measured (``benchmarks/results/selection_synthetic.md``, 2,400 synthetic problems): it beats
+    ``active`` where the paper says ``active`` is weak (warm-up mix, +4.2 points, CI excludes 0)
+    but pays 1–2.5 points on the other mixes, where committing to a random shortlist before the
+    improvers show themselves costs more than touring; overall it is not better than ``active``.
 
     :param window: window ``w`` of the local-linear forecast (≥ 3)
     :param evidence: threshold on ``z`` above which a lineage counts as improving (> 0)
