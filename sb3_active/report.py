@@ -190,7 +190,8 @@ def _pyplot():
 def plot_lineage_values(run: RunRecord, path: Path) -> Path:
     """Each lineage's value vs transitions spent, with the selection's switch points."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    many = len(run.names) > 6
+    fig, ax = plt.subplots(figsize=(13 if many else 8, 4.5 if len(run.names) <= 16 else 6))
     colors = plt.get_cmap("tab20" if len(run.names) > 10 else "tab10")
     for i, name in enumerate(run.names):
         xs = [h.transitions for h in run.history if h.lineage == i]
@@ -225,9 +226,12 @@ def plot_lineage_values(run: RunRecord, path: Path) -> Path:
     ax.set_title("Value of each lineage during the online stage")
     ax.grid(alpha=0.3)
     if run.history:
-        ax.legend(fontsize=7, loc="best", ncol=2 if len(run.names) > 6 else 1)
+        if many:  # beside the axes, so it hides no point
+            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+        else:
+            ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
@@ -246,7 +250,7 @@ def plot_budget(run: RunRecord, path: Path) -> Path:
     ax.set_title(f"Budget per candidate ({total} of {run.budget} transitions spent)")
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
@@ -265,7 +269,7 @@ def plot_best_value(run: RunRecord, path: Path) -> Path:
     ax.set_title("Best value found over time")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
@@ -450,7 +454,7 @@ def plot_bank_scores(rows: list[dict[str, Any]], path: Path) -> Path:
     ax.set_title("Rules replayed on the curve bank")
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
@@ -460,7 +464,7 @@ def plot_bank_curves(bank: Any, path: Path) -> Path:
     plt = _pyplot()
     values = np.asarray(bank.values, dtype=float)
     names = bank.names or [f"lineage_{i}" for i in range(len(values))]
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = plt.subplots(figsize=(13 if len(values) > 6 else 8, 4.5))
     for i, curve in enumerate(values):
         ax.plot(np.arange(len(curve)), curve, marker="o", ms=2, lw=1, label=names[i])
     if bank.pseudo_value is not None:
@@ -469,9 +473,12 @@ def plot_bank_curves(bank: Any, path: Path) -> Path:
     ax.set_ylabel("value estimate")
     ax.set_title("Curve bank")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2 if len(values) > 6 else 1)
+    if len(values) > 6:
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    else:
+        ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
