@@ -343,6 +343,11 @@ def pretrain_candidate(
     }
 
 
+def _dataset_ref(config: ExperimentConfig) -> str:
+    """The dataset id a job loads: a Minari id as is, a local path made absolute (jobs may run elsewhere)."""
+    return os.path.abspath(config.dataset.id) if os.path.exists(config.dataset.id) else config.dataset.id
+
+
 def _progress(total: int, desc: str, unit: str, enabled: bool):
     from tqdm.auto import tqdm
 
@@ -382,10 +387,10 @@ def pretrain_candidates(
                 function=pretrain_candidate,
                 kwargs={
                     "spec": candidate.to_dict(),
-                    "dataset_id": config.dataset.id,
+                    "dataset_id": _dataset_ref(config),
                     "seed": config.candidate_seed(seed, i),
-                    "model_path": str(paths.model_path(candidate.name)),
-                    "tensorboard_log": str(paths.tensorboard / "pretrain" / candidate.name),
+                    "model_path": str(paths.model_path(candidate.name).resolve()),
+                    "tensorboard_log": str((paths.tensorboard / "pretrain" / candidate.name).resolve()),
                     "device": config.device,
                 },
             )
@@ -620,12 +625,12 @@ def record_bank(
                 kwargs={
                     "spec": candidate.to_dict(),
                     "index": i,
-                    "model_path": str(paths.model_path(candidate.name)),
-                    "config": config.to_dict(),
+                    "model_path": str(paths.model_path(candidate.name).resolve()),
+                    "config": {**config.to_dict(), "dataset": {**config.dataset.to_dict(), "id": _dataset_ref(config)}},
                     "seed": int(seed),
                     "n_iterations": n,
-                    "out_path": str(out),
-                    "tensorboard_log": str(paths.tensorboard / "bank"),
+                    "out_path": str(out.resolve()),
+                    "tensorboard_log": str((paths.tensorboard / "bank").resolve()),
                     "true_eval_episodes": true_eval_episodes,
                 },
             )
