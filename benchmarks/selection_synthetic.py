@@ -43,7 +43,7 @@ N_ITERATIONS = (50, 100, 200)
 def mean_ci(x: np.ndarray, seed: int) -> tuple[float, float, float]:
     """Mean and 95 % BCa bootstrap CI over problems."""
     x = np.asarray(x, dtype=np.float64)
-    if np.ptp(x) == 0.0:
+    if x.size < 2 or np.ptp(x) == 0.0:
         return float(x.mean()), float(x.mean()), float(x.mean())
     res = bootstrap((x,), np.mean, n_resamples=2000, confidence_level=0.95, method="BCa", random_state=seed)
     return float(x.mean()), float(res.confidence_interval.low), float(res.confidence_interval.high)
@@ -98,7 +98,7 @@ def summarize(rows: list[dict], rule_names: list[str], seed: int) -> dict:
     scores = {r: np.array([row["scores"][r] for row in rows]) for r in rule_names}
     mixes = [row["mix"] for row in rows]
     groups = {"overall": np.ones(len(rows), dtype=bool)}
-    groups.update({mix: np.array([m == mix for m in mixes]) for mix in MIXES})
+    groups.update({mix: np.array([m == mix for m in mixes]) for mix in MIXES if mix in mixes})
     table = {
         group: {r: mean_ci(scores[r][mask], seed) for r in rule_names} | {"n": int(mask.sum())}
         for group, mask in groups.items()

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -97,3 +100,19 @@ def test_problem_stream_cycles_over_the_grid() -> None:
 def test_bad_generator_input(call, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_benchmark_script_runs_and_resumes(tmp_path) -> None:
+    import runpy
+
+    script = runpy.run_path(str(Path(__file__).parents[1] / "benchmarks" / "selection_synthetic.py"))
+    out = tmp_path / "bench"
+    args = ["--problems", "6", "--rules", "fta", "active", "active_commit", "--out", str(out)]
+    script["main"](args)
+    data = json.loads((tmp_path / "bench.json").read_text())
+    assert len(data["per_problem"]) == 6 and data["rules"] == ["fta", "active", "active_commit"]
+    low, mean, high = (data["table"]["overall"]["active"][k] for k in (1, 0, 2))
+    assert low <= mean <= high
+    assert "active_commit" in data["paired_vs_active"]
+    assert "| overall | 6 |" in (tmp_path / "bench.md").read_text()
+    assert not (tmp_path / "bench.partial.jsonl").exists()
