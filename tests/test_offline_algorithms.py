@@ -30,6 +30,16 @@ from sb3_active.offline import (
     set_offline_data,
 )
 
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Tiny networks: one intra-op thread is faster, and far faster on a shared machine."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
 OURS = ["td3bc", "rebrac", "iql", "cql", "calql", "awac"]
 TINY = {"net_arch": [32, 32]}
 
@@ -114,6 +124,10 @@ BANDIT_KWARGS: dict[str, dict] = {
 }
 
 
+# CQL's 3K extra actions per state make its steps the slowest: fewer of them
+BANDIT_STEPS = {"cql": 800, "calql": 800}
+
+
 def make(name: str, env: gym.Env | None = None, **kwargs):
     kwargs = {"policy_kwargs": dict(TINY), "seed": 0, "device": "cpu", "buffer_size": 1000, **kwargs}
     return ALGORITHMS[name]("MlpPolicy", env or ContextualBandit(), **kwargs)
@@ -128,7 +142,7 @@ def data() -> OfflineData:
 @pytest.mark.parametrize("name", OURS)
 def test_pretrained_policy_picks_the_best_in_data_action(name, data):
     model = make(name, **BANDIT_KWARGS[name])
-    model.pretrain(data, gradient_steps=1500)
+    model.pretrain(data, gradient_steps=BANDIT_STEPS.get(name, 1500))
     contexts = np.random.default_rng(1).uniform(-1, 1, (200, 2)).astype(np.float32)
     actions, _ = model.predict(contexts, deterministic=True)
     error = np.abs(actions - best_action(contexts))

@@ -14,6 +14,15 @@ from sb3_active.offline import losses
 from sb3_active.offline.networks import EnsembleCritic, gaussian_log_prob, squashed_gaussian_sample
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Tiny networks: one intra-op thread is faster, and far faster on a shared machine."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
 def t(x) -> th.Tensor:
     return th.tensor(x, dtype=th.float32)
 
@@ -172,3 +181,30 @@ def test_detached_critic_params_pass_gradients_to_actions_only():
     critic.q_values(th.randn(4, 3), actions, critic.q_net.detached_params(slice(0, 1))).sum().backward()
     assert actions.grad is not None and actions.grad.abs().sum() > 0
     assert all(p.grad is None for p in critic.parameters())
+
+
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_bfloat16_critic_stays_close_to_float32_and_trains_float32_parameters(layer_norm):
+    obs_space = spaces.Box(-1, 1, (4,), np.float32)
+    act_space = spaces.Box(-1, 1, (2,), np.float32)
+    exact = EnsembleCritic(
+        obs_space, act_space, [64, 64], FlattenExtractor(obs_space), 4, layer_norm=layer_norm
+    )
+    fast = EnsembleCritic(
+        obs_space,
+        act_space,
+        [64, 64],
+        FlattenExtractor(obs_space),
+        4,
+        layer_norm=layer_norm,
+        precision="bfloat16",
+    )
+    fast.load_state_dict(exact.state_dict())
+    obs, act = th.randn(256, 4), th.rand(256, 2) * 2 - 1
+    q_exact, q_fast = exact.q_values(obs, act), fast.q_values(obs, act)
+    assert q_fast.dtype == th.float32
+    assert (q_fast - q_exact).abs().max() < 0.02 * q_exact.abs().max() + 1e-3
+    q_fast.sum().backward()
+    assert all(p.grad is not None and p.grad.dtype == th.float32 for p in fast.parameters())
+    with pytest.raises(ValueError, match="precision"):
+        EnsembleCritic(obs_space, act_space, [8], FlattenExtractor(obs_space), 4, precision="float16")

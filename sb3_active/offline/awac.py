@@ -121,7 +121,7 @@ class AWAC(OfflineAlgorithm, SAC):
 
         mean, log_std = self.actor.dist_params(obs)
         with th.no_grad():
-            eps = th.randn(obs.shape[0], self.n_action_samples, actions.shape[1])
+            eps = th.randn(obs.shape[0], self.n_action_samples, actions.shape[1], device=obs.device)
             a_pi = (mean.detach().unsqueeze(1) + log_std.detach().exp() * eps).clamp_(-1.0, 1.0)
             # one pass over [a_D | K policy actions], then min over critics: (B, 1 + K)
             q = self.critic.q_values(obs, th.cat([actions.unsqueeze(1), a_pi], dim=1)).amin(dim=0)

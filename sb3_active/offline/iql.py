@@ -11,12 +11,17 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from torch import nn
 
 from sb3_active.offline.buffers import OfflineReplaySamples
 from sb3_active.offline.common import OfflineAlgorithm
 from sb3_active.offline.losses import awr_weights, expectile_loss, td_loss
-from sb3_active.offline.networks import EnsembleCritic, GaussianActor, gaussian_log_prob, polyak_lerp
+from sb3_active.offline.networks import (
+    EnsembleCritic,
+    EnsembleMLP,
+    GaussianActor,
+    gaussian_log_prob,
+    polyak_lerp,
+)
 from sb3_active.offline.policies import IQLPolicy
 
 
@@ -45,7 +50,7 @@ class IQL(OfflineAlgorithm, OffPolicyAlgorithm):
     actor: GaussianActor
     critic: EnsembleCritic
     critic_target: EnsembleCritic
-    value_net: nn.Sequential
+    value_net: EnsembleMLP
 
     def __init__(
         self,
@@ -131,7 +136,7 @@ class IQL(OfflineAlgorithm, OffPolicyAlgorithm):
                 batch.next_observations
             )
         critic_loss = td_loss(self.critic.q_values(obs, actions), target)
-        v = self.value_net(obs)
+        v = self.value_net(obs)[0]
         value_loss = expectile_loss(q_target - v, self.expectile)
         weights = awr_weights(q_target - v.detach(), self.beta, self.max_weight).squeeze(-1)
         mean, log_std = self.actor.dist_params(obs)

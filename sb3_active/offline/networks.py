@@ -113,18 +113,10 @@ class EnsembleMLP(nn.Module):
         sl = slice(None) if members is None else members
         return tuple([p.detach()[sl] for p in group] for group in self.params())  # type: ignore[return-value]
 
-    def _hidden(self, h: th.Tensor, layer: int, params: EnsembleParams) -> th.Tensor:
-        h = h.relu_() if self._relu else self.activation(h)
-        if self.layer_norm:
-            normed = F.layer_norm(h.float(), h.shape[-1:])
-            h = th.addcmul(params[3][layer], normed, params[2][layer])
-        return h
-
     def forward(self, x: th.Tensor, params: EnsembleParams | None = None) -> th.Tensor:
         """:param x: ``(batch, in)`` shared by all members or ``(n_members, batch, in)``
         :return: ``(n_members, batch, out)``"""
-        params = self.params() if params is None else params
-        weights, biases = params[0], params[1]
+        weights, biases, gains, offsets = self.params() if params is None else params
         if x.dim() == 2:
             x = x.expand(weights[0].shape[0], *x.shape)
         low, last = self._low, len(weights) - 1
@@ -132,12 +124,20 @@ class EnsembleMLP(nn.Module):
             low = th.bfloat16
         h = x
         for layer in range(last + 1):
+            w, b = weights[layer], biases[layer]
             if layer > 0:
-                h = self._hidden(h, layer - 1, params)
+                h = h.relu_() if self._relu else self.activation(h)
+                if self.layer_norm:
+                    # LN(h) * g + o feeds the next layer: fold the affine into its weights,
+                    # (LN(h) * g + o) W + b = LN(h) (diag(g) W) + (o W + b), so the big
+                    # activation only passes through the fused, affine-free layer_norm.
+                    h = F.layer_norm(h, h.shape[-1:])
+                    b = th.baddbmm(b, offsets[layer - 1], w)
+                    w = gains[layer - 1].transpose(1, 2) * w
             if low is None or layer == last:
-                h = th.baddbmm(biases[layer], h.float(), weights[layer])
+                h = th.baddbmm(b, h.float(), w)
             else:
-                h = th.baddbmm(biases[layer].to(low), h.to(low), weights[layer].to(low))
+                h = th.baddbmm(b.to(low), h.to(low), w.to(low))
         return h
 
 

@@ -18,7 +18,6 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.torch_layers import (
     BaseFeaturesExtractor,
     FlattenExtractor,
-    create_mlp,
     get_actor_critic_arch,
 )
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
@@ -26,7 +25,7 @@ from stable_baselines3.sac.policies import SACPolicy
 from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
 
-from sb3_active.offline.networks import EnsembleCritic, GaussianActor, SquashedGaussianActor
+from sb3_active.offline.networks import EnsembleCritic, EnsembleMLP, GaussianActor, SquashedGaussianActor
 
 
 def default_optimizer_kwargs(
@@ -80,6 +79,9 @@ class OfflineTD3Policy(ObservationNormalizer, TD3Policy):
 
     :param critic_layer_norm: LayerNorm in the critic's hidden layers (ReBRAC)
     :param normalize_observations: normalise observations with the dataset statistics
+    :param critic_precision: matrix-product dtype of the critics' hidden layers, ``"auto"``
+        (bfloat16 on CPUs that multiply it in hardware, else float32), ``"float32"`` or
+        ``"bfloat16"``; see ``networks.EnsembleMLP``
     Other parameters: see SB3's ``TD3Policy`` (``net_arch`` defaults to ``[256, 256]``).
     """
 
@@ -102,7 +104,7 @@ class OfflineTD3Policy(ObservationNormalizer, TD3Policy):
         share_features_extractor: bool = False,
         critic_layer_norm: bool = False,
         normalize_observations: bool = False,
-        critic_precision: str = "float32",
+        critic_precision: str = "auto",
     ) -> None:
         self.critic_layer_norm = critic_layer_norm  # read by make_critic during TD3Policy._build
         self.critic_precision = critic_precision
@@ -143,6 +145,7 @@ class OfflineSACPolicy(ObservationNormalizer, SACPolicy):
     """SAC policy (``tanh``-Gaussian actor) with an ``EnsembleCritic`` (CQL, Cal-QL).
 
     :param normalize_observations: normalise observations with the dataset statistics
+    :param critic_precision: see ``OfflineTD3Policy``
     Other parameters: see SB3's ``SACPolicy`` (``use_sde`` is not supported).
     """
 
@@ -168,7 +171,7 @@ class OfflineSACPolicy(ObservationNormalizer, SACPolicy):
         n_critics: int = 2,
         share_features_extractor: bool = False,
         normalize_observations: bool = False,
-        critic_precision: str = "float32",
+        critic_precision: str = "auto",
     ) -> None:
         self.critic_precision = critic_precision
         super().__init__(
@@ -237,7 +240,8 @@ class GaussianSACPolicy(OfflineSACPolicy):
 
 
 class IQLPolicy(ObservationNormalizer, BasePolicy):
-    """IQL's networks: Gaussian actor ``pi(a|s)``, ensemble ``Q_i(s, a)`` (+ target) and ``V(s)``.
+    """IQL's networks: Gaussian actor ``pi(a|s)``, ensemble ``Q_i(s, a)`` (+ target) and ``V(s)``
+    (a one-member ``EnsembleMLP``: ``value_net(obs)`` is ``(1, batch, 1)``).
 
     ``critic.optimizer`` trains Q and V together (as d3rlpy does); ``actor.optimizer``
     trains the policy.
@@ -247,12 +251,13 @@ class IQLPolicy(ObservationNormalizer, BasePolicy):
     :param log_std_min: lower clamp of the actor's ``log_std`` (d3rlpy: -5)
     :param log_std_max: upper clamp (d3rlpy: 2)
     :param normalize_observations: normalise observations with the dataset statistics
+    :param critic_precision: see ``OfflineTD3Policy`` (applies to Q and V)
     """
 
     actor: GaussianActor
     critic: EnsembleCritic
     critic_target: EnsembleCritic
-    value_net: nn.Sequential
+    value_net: EnsembleMLP
 
     def __init__(
         self,
@@ -270,7 +275,7 @@ class IQLPolicy(ObservationNormalizer, BasePolicy):
         log_std_min: float = -5.0,
         log_std_max: float = 2.0,
         normalize_observations: bool = False,
-        critic_precision: str = "float32",
+        critic_precision: str = "auto",
     ) -> None:
         self.critic_precision = critic_precision
         super().__init__(
@@ -317,7 +322,9 @@ class IQLPolicy(ObservationNormalizer, BasePolicy):
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.set_training_mode(False)
         obs_dim = int(np.prod(self.observation_space.shape))  # type: ignore[arg-type]
-        self.value_net = nn.Sequential(*create_mlp(obs_dim, 1, self.critic_arch, self.activation_fn))
+        self.value_net = EnsembleMLP(
+            1, obs_dim, 1, self.critic_arch, self.activation_fn, precision=self.critic_precision
+        )
         self.actor.optimizer = self.optimizer_class(  # type: ignore[call-arg]
             self.actor.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
         )
