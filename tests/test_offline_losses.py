@@ -208,3 +208,16 @@ def test_bfloat16_critic_stays_close_to_float32_and_trains_float32_parameters(la
     assert all(p.grad is not None and p.grad.dtype == th.float32 for p in fast.parameters())
     with pytest.raises(ValueError, match="precision"):
         EnsembleCritic(obs_space, act_space, [8], FlattenExtractor(obs_space), 4, precision="float16")
+
+
+def test_gaussian_actor_log_std_is_squashed_into_its_range_like_d3rlpy():
+    from sb3_active.offline.networks import GaussianActor
+
+    obs_space = spaces.Box(-1, 1, (3,), np.float32)
+    act_space = spaces.Box(-1, 1, (2,), np.float32)
+    actor = GaussianActor(obs_space, act_space, [8], FlattenExtractor(obs_space), 3, log_std_min=-5.0, log_std_max=2.0)
+    _, log_std = actor.dist_params(th.zeros(1, 3))
+    assert log_std.tolist() == pytest.approx([-1.5, -1.5])  # -5 + 7 * sigmoid(0)
+    with th.no_grad():
+        actor.log_std.fill_(50.0)
+    assert actor.dist_params(th.zeros(1, 3))[1].tolist() == pytest.approx([2.0, 2.0])

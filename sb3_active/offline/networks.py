@@ -259,10 +259,11 @@ class GaussianActor(BasePolicy):
     """Gaussian policy ``N(tanh(mu(s)), exp(log_std))`` with a state-independent ``log_std``.
 
     d3rlpy's ``NormalPolicy(use_std_parameter=True)`` used by IQL (``log_std`` in
-    [-5, 2]) and AWAC ([-6, 0]). Sampled actions are clipped to [-1, 1].
+    [-5, 2], initially -1.5) and AWAC ([-6, 0], initially -3), squashed into its range
+    by a sigmoid. Sampled actions are clipped to [-1, 1].
 
-    :param log_std_min: lower clamp of ``log_std``
-    :param log_std_max: upper clamp of ``log_std``
+    :param log_std_min: lower bound of ``log_std``
+    :param log_std_max: upper bound of ``log_std``
     """
 
     action_space: spaces.Box
@@ -311,10 +312,13 @@ class GaussianActor(BasePolicy):
         return data
 
     def dist_params(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """``(mean (batch, act_dim), log_std (act_dim,))`` for flat float ``features``."""
-        return th.tanh(self.mu(self.latent_pi(features))), self.log_std.clamp(
-            self.log_std_min, self.log_std_max
-        )
+        """``(mean (batch, act_dim), log_std (act_dim,))`` for flat float ``features``.
+
+        ``log_std = log_std_min + sigmoid(p) (log_std_max - log_std_min)`` with the free
+        parameter ``p`` (initialised at 0: the middle of the range), as d3rlpy.
+        """
+        span = self.log_std_max - self.log_std_min
+        return th.tanh(self.mu(self.latent_pi(features))), self.log_std_min + span * th.sigmoid(self.log_std)
 
     def log_prob(self, features: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """``log pi(a|s)`` summed over action dimensions, ``(batch,)``."""
