@@ -411,10 +411,11 @@ class ActiveCommitRule(ActiveRule):
     estimate from a handful of points is too unreliable, and until 5 differences exist nothing
     counts as an improvement). In that regime the end of a warm-up cannot be predicted from the
     values (flat is flat), so what helps is depth: this rule then gives a share ``share`` of the
-    iterations to a fixed *shortlist* of ``shortlist`` lineages, drawn once from the state's RNG
-    (``state.memo["commit_shortlist"]``) and fine-tuned in alternation (fewest iterations
-    first) — the "consistent risk-taking" the paper suggests — and the other iterations go to
-    ``active``'s own choice, which keeps the exploration needed to tell candidates apart. As soon
+    iterations to a fixed *shortlist* of ``shortlist`` lineages — the ones ``active``'s own
+    criterion ranks best at the first choice without improvement (ties: lowest index), kept in
+    ``state.memo["commit_shortlist"]`` — fine-tuned in alternation (fewest iterations first):
+    the "consistent risk-taking" the paper suggests. The other iterations go to ``active``'s
+    own choice, which keeps the exploration needed to tell candidates apart. As soon
     as any lineage shows improvement beyond its noise (``z_i ≥ evidence``; typically a
     shortlisted lineage leaving its warm-up), every choice is ``active``'s again. The
     initialisation (one iteration per candidate, index order) is ``active``'s.
@@ -422,10 +423,10 @@ class ActiveCommitRule(ActiveRule):
     Defaults: ``shortlist=2, share=1.0`` (full commitment while nothing improves). See
     :class:`ActiveHedgeRule` for the half-share variant.
 
-    Measured (``benchmarks/results/selection_synthetic.md``, 2,400 synthetic problems): it beats
-    ``active`` where the paper says ``active`` is weak (warm-up mix, +4.2 points, CI excludes 0)
-    but pays 1–2.5 points on the other mixes, where committing to a random shortlist before the
-    improvers show themselves costs more than touring; overall it is not better than ``active``.
+    Measured (``benchmarks/results/selection_synthetic.md``, 2,400 synthetic problems, paired
+    against ``active``): +6.7 points in the warm-up mix, +1.0 overall (95 % CI [+0.6, +1.5]),
+    but −1.2 and −1.5 in the ``paper`` and ``improving`` mixes, where committing before the
+    improvers show themselves costs more than touring.
 
     :param window: window ``w`` of the local-linear forecast (≥ 3)
     :param evidence: threshold on ``z`` above which a lineage counts as improving (> 0)
@@ -460,8 +461,9 @@ class ActiveCommitRule(ActiveRule):
             return choice
         memo = state.memo
         if "commit_shortlist" not in memo:
-            order = state.rng.permutation(state.n_lineages)[: self.shortlist]
-            memo["commit_shortlist"] = [int(i) for i in order]
+            scores = self.last_info["score"]
+            order = sorted(range(state.n_lineages), key=lambda i: (scores[i], i))
+            memo["commit_shortlist"] = order[: self.shortlist]
         memo["commit_stalled"] = memo.get("commit_stalled", 0) + 1  # choices made while nothing improves
         given = memo.get("commit_given", 0)
         if given >= self.share * memo["commit_stalled"]:
@@ -475,8 +477,10 @@ class ActiveCommitRule(ActiveRule):
 class ActiveHedgeRule(ActiveCommitRule):
     """active_hedge: :class:`ActiveCommitRule` with ``shortlist=1, share=0.5``.
 
-    While no lineage shows improvement, every other iteration deepens one lineage drawn at
-    random (insurance against a long warm-up); the others are ``active``'s choice. Cheaper
+    While no lineage shows improvement, every other iteration deepens one lineage (``active``'s
+    favourite when the stall began: insurance against a long warm-up); the others are
+    ``active``'s choice. Measured: +3.7 points in the warm-up mix, +1.2 overall (CI [+0.7, +1.6]),
+    no mix significantly worse than ``active`` (``benchmarks/results/selection_synthetic.md``). Cheaper
     than full commitment when some lineage is about to improve, less deep when none is.
     """
 

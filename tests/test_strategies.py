@@ -311,13 +311,17 @@ def test_active_commit_deepens_a_shortlist_while_nothing_improves() -> None:
     curves = warmup_curves()
     rule = make_rule("active_commit")
     state = SelectionState(8, 60, pseudo_value=0.0, seed=1)
-    choices, reasons = [], []
+    choices, reasons, first_scores = [], [], None
     while state.iterations_spent < state.n_iterations and (i := rule.select(state)) is not None:
         choices.append(i)
         reasons.append(rule.last_info["chosen_by"])
+        if first_scores is None and reasons[-1] == "commit":
+            first_scores = rule.last_info["score"]
         state.record(i, curves[i, len(state.values[i]) + 1])
     shortlist = state.memo["commit_shortlist"]
     assert len(shortlist) == 2 and reasons[:8] == ["init"] * 8 and choices[:8] == list(range(8))
+    # the shortlist is active's own two favourites when the stall began
+    assert shortlist == sorted(range(8), key=lambda i: (first_scores[i], i))[:2]
     first_commit = reasons.index("commit")
     assert first_commit == 8
     committed = [c for c, r in zip(choices, reasons) if r == "commit"]
