@@ -170,8 +170,9 @@ def test_bank_then_replay_matches_the_live_run(tiny_config: Path, capsys, monkey
     if history_file.is_file():
         history = json.loads(history_file.read_text())
         outcome = replay("active", bank, seed=0)
-        assert outcome.choices == [h["lineage"] for h in history]
-        assert outcome.estimate == max(h["value"] for h in history)
+        live = [(h["lineage"], h["iteration"], h["value"]) for h in history]
+        assert outcome.choices == [h["lineage"] for h in history], (live, bank.values.tolist())
+        assert outcome.estimate == max(h["value"] for h in history), (live, bank.values.tolist())
     # a bank with separate, more accurate "true" values for scoring (stochastic mode)
     assert main(["bank", str(tiny_config), "--run-dir", "local", "--workers", "0", "--no-progress",
                  "--n-iterations", "1", "--true-eval-episodes", "1"]) == 0
