@@ -215,9 +215,30 @@ def test_gaussian_actor_log_std_is_squashed_into_its_range_like_d3rlpy():
 
     obs_space = spaces.Box(-1, 1, (3,), np.float32)
     act_space = spaces.Box(-1, 1, (2,), np.float32)
-    actor = GaussianActor(obs_space, act_space, [8], FlattenExtractor(obs_space), 3, log_std_min=-5.0, log_std_max=2.0)
+    actor = GaussianActor(
+        obs_space, act_space, [8], FlattenExtractor(obs_space), 3, log_std_min=-5.0, log_std_max=2.0
+    )
     _, log_std = actor.dist_params(th.zeros(1, 3))
     assert log_std.tolist() == pytest.approx([-1.5, -1.5])  # -5 + 7 * sigmoid(0)
     with th.no_grad():
         actor.log_std.fill_(50.0)
     assert actor.dist_params(th.zeros(1, 3))[1].tolist() == pytest.approx([2.0, 2.0])
+
+
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_q_values_with_samples_matches_separate_passes(precision):
+    obs_space = spaces.Box(-1, 1, (3,), np.float32)
+    act_space = spaces.Box(-1, 1, (2,), np.float32)
+    critic = EnsembleCritic(
+        obs_space, act_space, [16, 16], FlattenExtractor(obs_space), 3, precision=precision
+    )
+    exact = EnsembleCritic(
+        obs_space, act_space, [16, 16], FlattenExtractor(obs_space), 3, precision=precision
+    )
+    exact.load_state_dict(critic.state_dict())
+    obs, act, sampled = th.randn(6, 3), th.rand(6, 2) * 2 - 1, th.rand(6, 4, 2) * 2 - 1
+    q_data, q_samples = critic.q_values_with_samples(obs, act, sampled)
+    assert q_data.shape == (2, 6, 1) and q_samples.shape == (2, 6, 4)
+    assert th.allclose(q_data, exact.q_values(obs, act), atol=1e-6)  # dataset actions: exact output layer
+    tol = 1e-5 if precision == "float32" else 2e-2
+    assert th.allclose(q_samples, exact.q_values(obs, sampled), atol=tol, rtol=tol)

@@ -21,7 +21,12 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
-from stable_baselines3.common.utils import configure_logger, get_schedule_fn, update_learning_rate
+from stable_baselines3.common.utils import configure_logger, update_learning_rate
+
+try:  # SB3 >= 2.6
+    from stable_baselines3.common.utils import FloatSchedule as _schedule
+except ImportError:  # pragma: no cover - older SB3
+    from stable_baselines3.common.utils import get_schedule_fn as _schedule
 
 from sb3_active.data import DatasetError, OfflineData
 from sb3_active.offline.buffers import OfflineReplayBuffer, OfflineReplaySamples
@@ -129,7 +134,7 @@ class OfflineAlgorithm:
         assert isinstance(self.replay_buffer, OfflineReplayBuffer)
         self.replay_buffer.set_sampling(self.offline_sampling, self.online_fraction)
         self.actor_lr_schedule = (
-            None if self.actor_learning_rate is None else get_schedule_fn(self.actor_learning_rate)
+            None if self.actor_learning_rate is None else _schedule(self.actor_learning_rate)
         )
         self._create_aliases()  # type: ignore[attr-defined]
         self._setup_polyak()

@@ -161,10 +161,12 @@ class CQL(OfflineAlgorithm, SAC):
             a_pi_next, log_pi_next = squashed_gaussian_sample(next_mean, next_log_std, k)
             a_random = th.empty_like(a_pi).uniform_(-1.0, 1.0)
         # one ensemble pass at s over [a_D | K uniform | K pi(.|s) | K pi(.|s')]
-        q = self.critic.q_values(obs, th.cat([actions.unsqueeze(1), a_random, a_pi, a_pi_next], dim=1))
-        q_data, q_random = q[..., :1], q[..., 1 : 1 + k]
-        q_pi = self._bound_policy_values(q[..., 1 + k : 1 + 2 * k], batch)
-        q_pi_next = self._bound_policy_values(q[..., 1 + 2 * k :], batch)
+        q_data, q = self.critic.q_values_with_samples(
+            obs, actions, th.cat([a_random, a_pi, a_pi_next], dim=1)
+        )
+        q_random = q[..., :k]
+        q_pi = self._bound_policy_values(q[..., k : 2 * k], batch)
+        q_pi_next = self._bound_policy_values(q[..., 2 * k :], batch)
         logsumexp = cql_logsumexp(q_random, q_pi, log_pi, q_pi_next, log_pi_next, actions.shape[1])
         gap = conservative_penalty(logsumexp, q_data, self.conservative_weight, self.alpha_threshold)
 

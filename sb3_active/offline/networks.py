@@ -113,8 +113,13 @@ class EnsembleMLP(nn.Module):
         sl = slice(None) if members is None else members
         return tuple([p.detach()[sl] for p in group] for group in self.params())  # type: ignore[return-value]
 
-    def forward(self, x: th.Tensor, params: EnsembleParams | None = None) -> th.Tensor:
+    def forward(
+        self, x: th.Tensor, params: EnsembleParams | None = None, exact_rows: int | None = None
+    ) -> th.Tensor:
         """:param x: ``(batch, in)`` shared by all members or ``(n_members, batch, in)``
+        :param exact_rows: with a bfloat16 precision, only the first ``exact_rows`` rows get the
+            float32 output layer; the others' outputs are rounded to bfloat16 (~3 significant
+            digits: CQL's sampled-action values inside a log-sum-exp)
         :return: ``(n_members, batch, out)``"""
         weights, biases, gains, offsets = self.params() if params is None else params
         if x.dim() == 2:
@@ -134,7 +139,13 @@ class EnsembleMLP(nn.Module):
                     h = F.layer_norm(h, h.shape[-1:])
                     b = th.baddbmm(b, offsets[layer - 1], w)
                     w = gains[layer - 1].transpose(1, 2) * w
-            if low is None or layer == last:
+            if low is not None and layer == last and exact_rows is not None:
+                # split (not two slices): its backward is one cat, no zero-filled full-size grads
+                h_exact, h_rounded = h.split([exact_rows, h.shape[1] - exact_rows], dim=1)
+                exact = th.baddbmm(b, h_exact.float(), w)
+                rounded = th.baddbmm(b.to(low), h_rounded.contiguous(), w.to(low)).float()
+                h = th.cat([exact, rounded], dim=1)
+            elif low is None or layer == last:
                 h = th.baddbmm(b, h.float(), w)
             else:
                 h = th.baddbmm(b.to(low), h.to(low), w.to(low))
@@ -199,6 +210,26 @@ class EnsembleCritic(BaseModel):
         # one (B*K, obs+act) input: a single fused matmul+bias writes the first layer once
         inputs = th.cat([obs.unsqueeze(1).expand(batch, k, obs.shape[1]), actions], dim=2)
         return self.q_net(inputs.view(batch * k, -1), params).view(-1, batch, k)
+
+    def q_values_with_samples(
+        self, obs: th.Tensor, actions: th.Tensor, sampled_actions: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """All critics on the dataset actions and on ``K`` sampled actions per state, in one pass.
+
+        With a bfloat16 precision the sampled-action values keep bfloat16 output precision
+        (they only enter CQL's log-sum-exp); the dataset-action values are exact float32.
+
+        :param obs: ``(B, obs_dim)``; ``actions`` ``(B, act_dim)``; ``sampled_actions`` ``(B, K, act_dim)``
+        :return: ``(n_critics, B, 1)`` and ``(n_critics, B, K)``
+        """
+        batch, k, _ = sampled_actions.shape
+        repeated = obs.unsqueeze(1).expand(batch, k, obs.shape[1])
+        inputs = th.cat(
+            [th.cat([obs, actions], dim=1), th.cat([repeated, sampled_actions], dim=2).view(batch * k, -1)],
+            dim=0,
+        )
+        q = self.q_net(inputs, exact_rows=batch)
+        return q[:, :batch], q[:, batch:].view(-1, batch, k)
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         with th.set_grad_enabled(not self.share_features_extractor and th.is_grad_enabled()):
