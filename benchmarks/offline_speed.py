@@ -185,7 +185,9 @@ def step_flops(algo: str, obs_dim: int = OBS_DIM, act_dim: int = ACT_DIM) -> lis
     raise KeyError(algo)
 
 
-def measure_matmul_gflops(batches: list[int], seconds: float = 0.4) -> dict[int, float]:
+def measure_matmul_gflops(
+    batches: list[int], seconds: float = 0.4, dtype: str = "float32"
+) -> dict[int, float]:
     """GFLOP/s of the matmuls of one training pass of a 2×256 critic, per batch size.
 
     Per layer (d_in -> d_out) at batch B: forward ``X @ W``, backward ``dY @ W.T`` and
@@ -199,7 +201,15 @@ def measure_matmul_gflops(batches: list[int], seconds: float = 0.4) -> dict[int,
     for batch in batches:
         layers = []
         for a, b in itertools.pairwise(dims):
-            layers.append((torch.randn(batch, a), torch.randn(a, b), torch.randn(batch, b), torch.randn(b)))
+            dt = getattr(torch, dtype)
+            layers.append(
+                (
+                    torch.randn(batch, a, dtype=dt),
+                    torch.randn(a, b, dtype=dt),
+                    torch.randn(batch, b, dtype=dt),
+                    torch.randn(b, dtype=dt),
+                )
+            )
         flops_per_pass = sum(3 * 2 * batch * a * b for a, b in itertools.pairwise(dims))
 
         def one_pass(layers: list = layers) -> None:
@@ -220,9 +230,17 @@ def measure_matmul_gflops(batches: list[int], seconds: float = 0.4) -> dict[int,
     return out
 
 
-def bound_steps_per_second(parts: list[Part], gflops: dict[int, float]) -> float:
-    """Best-possible steps/s: the step's FLOPs at the measured matmul throughput of each part's batch."""
-    seconds = sum(p.flops / (gflops[p.batch] * 1e9) for p in parts)
+def bound_steps_per_second(
+    parts: list[Part], gflops: dict[int, float], critic_gflops: dict[int, float] | None = None
+) -> float:
+    """Best-possible steps/s: the step's FLOPs at the measured matmul throughput of each part's batch.
+
+    :param critic_gflops: throughput for the critic (Q) parts, e.g. bfloat16 matmuls; default ``gflops``
+    """
+    critic_gflops = critic_gflops or gflops
+    seconds = sum(
+        p.flops / ((critic_gflops if p.what.startswith("Q") else gflops)[p.batch] * 1e9) for p in parts
+    )
     return 1.0 / seconds
 
 
@@ -367,6 +385,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     for r in range(args.repeats):
         result["matmul_gflops"].append({str(b): g for b, g in measure_matmul_gflops(batches).items()})
+        result.setdefault("matmul_gflops_bf16", []).append(
+            {str(b): g for b, g in measure_matmul_gflops(batches, dtype="bfloat16").items()}
+        )
         for i, algo in enumerate(algos):
             entry = per_algo[algo]
             names = [n for n in sides if entry["sides"][n]["prepare"].get("ok")]
@@ -414,6 +435,11 @@ def _summarise(result: dict[str, Any]) -> None:
     keys = result["matmul_gflops"][0].keys() if result["matmul_gflops"] else []
     gflops = {int(k): statistics.median(m[k] for m in result["matmul_gflops"]) for k in keys}
     result["matmul_gflops_median"] = {str(k): v for k, v in gflops.items()}
+    bf16_runs = result.get("matmul_gflops_bf16", [])
+    gflops_bf16 = {
+        int(k): statistics.median(m[k] for m in bf16_runs) for k in (bf16_runs[0] if bf16_runs else [])
+    }
+    result["matmul_gflops_bf16_median"] = {str(k): v for k, v in gflops_bf16.items()}
     for algo, entry in result["algorithms"].items():
         medians = {}
         for name, side in entry["sides"].items():
@@ -444,6 +470,10 @@ def _summarise(result: dict[str, Any]) -> None:
             entry["bound_steps_per_second"] = bound
             entry["ours_fraction_of_bound"] = ours / bound if ours else None
             entry["d3rlpy_fraction_of_bound"] = theirs / bound if theirs else None
+            if gflops_bf16:
+                entry["bound_bf16_critic_steps_per_second"] = bound_steps_per_second(
+                    step_flops(algo), gflops, gflops_bf16
+                )
 
 
 def _fmt(x: float | None, spec: str = ".1f") -> str:
@@ -516,6 +546,24 @@ def to_markdown(result: dict[str, Any]) -> str:
         "",
         "Measured matmul throughput (median over repeats; the forward and both backward matmuls of a "
         "14→256→256→1 critic): " + ", ".join(f"batch {b}: {v:.0f} GFLOP/s" for b, v in g.items()) + ".",
+        "",
+        "Same in bfloat16: "
+        + (
+            ", ".join(
+                f"batch {b}: {v:.0f} GFLOP/s" for b, v in result.get("matmul_gflops_bf16_median", {}).items()
+            )
+            or "n/a"
+        )
+        + "; FLOP bound with the critic parts in bfloat16 (steps/s): "
+        + (
+            ", ".join(
+                f"{e['label']} {e['bound_bf16_critic_steps_per_second']:.1f}"
+                for e in result["algorithms"].values()
+                if e.get("bound_bf16_critic_steps_per_second")
+            )
+            or "n/a"
+        )
+        + ".",
         "",
         (
             "FLOP bound = 1 / Σ_parts (FLOPs of the part / throughput at the part's batch); the parts (analytic, "
