@@ -79,9 +79,11 @@ class OfflineTD3Policy(ObservationNormalizer, TD3Policy):
 
     :param critic_layer_norm: LayerNorm in the critic's hidden layers (ReBRAC)
     :param normalize_observations: normalise observations with the dataset statistics
-    :param critic_precision: matrix-product dtype of the critics' hidden layers, ``"auto"``
-        (bfloat16 on CPUs that multiply it in hardware, else float32), ``"float32"`` or
-        ``"bfloat16"``; see ``networks.EnsembleMLP``
+    :param critic_precision: matrix-product dtype of the critics' hidden layers:
+        ``"float32"`` (default: the same numbers on every machine), ``"bfloat16"``, or
+        ``"auto"`` (bfloat16 on CPUs that multiply it in hardware, else float32: up to 2-3x
+        faster pretraining for CQL/Cal-QL/ReBRAC/AWAC, results then depend on the CPU);
+        see ``networks.EnsembleMLP``
     Other parameters: see SB3's ``TD3Policy`` (``net_arch`` defaults to ``[256, 256]``).
     """
 
@@ -104,7 +106,7 @@ class OfflineTD3Policy(ObservationNormalizer, TD3Policy):
         share_features_extractor: bool = False,
         critic_layer_norm: bool = False,
         normalize_observations: bool = False,
-        critic_precision: str = "auto",
+        critic_precision: str = "float32",
     ) -> None:
         self.critic_layer_norm = critic_layer_norm  # read by make_critic during TD3Policy._build
         self.critic_precision = critic_precision
@@ -171,7 +173,7 @@ class OfflineSACPolicy(ObservationNormalizer, SACPolicy):
         n_critics: int = 2,
         share_features_extractor: bool = False,
         normalize_observations: bool = False,
-        critic_precision: str = "auto",
+        critic_precision: str = "float32",
     ) -> None:
         self.critic_precision = critic_precision
         super().__init__(
@@ -275,7 +277,7 @@ class IQLPolicy(ObservationNormalizer, BasePolicy):
         log_std_min: float = -5.0,
         log_std_max: float = 2.0,
         normalize_observations: bool = False,
-        critic_precision: str = "auto",
+        critic_precision: str = "float32",
     ) -> None:
         self.critic_precision = critic_precision
         super().__init__(
