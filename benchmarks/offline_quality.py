@@ -274,7 +274,8 @@ def build_table(runs: list[dict[str, Any]]) -> str:
     ]
 
     def order(r: dict[str, Any]) -> tuple:
-        return (r["dataset_id"], ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 99, r.get("library", ""))
+        ours = r.get("library", "sb3_active") == "sb3_active"
+        return (r["dataset_id"], ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 99, not ours)
 
     for r in sorted(runs, key=order):
         label = LABELS.get(r["algo"], r["algo"])
