@@ -56,6 +56,7 @@ from stable_baselines3.common.type_aliases import TrainFrequencyUnit
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_active.callbacks.budget import BudgetCallback, BudgetLedger
+from sb3_active.strategies import to_jsonable
 
 if TYPE_CHECKING:
     from sb3_active.bank import CurveBank
@@ -110,7 +111,7 @@ def capture_rng(action_space: gym.Space | None = None) -> dict[str, Any]:
             base64.b64encode(s.numpy().tobytes()).decode("ascii") for s in th.cuda.get_rng_state_all()
         ]
     if action_space is not None:
-        state["action_space"] = _jsonable(action_space.np_random.bit_generator.state)
+        state["action_space"] = to_jsonable(action_space.np_random.bit_generator.state)
     return state
 
 
@@ -163,18 +164,6 @@ def isolated_rng() -> Iterator[None]:
         yield
     finally:
         apply_rng(saved)
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
 
 
 # --------------------------------------------------------------------------------------------------- envs

@@ -160,8 +160,8 @@ class SelectionState:
             "iterations_spent": self.iterations_spent,
             "history": [list(h) for h in self.history],
             "best": None if self._best is None else list(self._best),
-            "rng": _jsonable(self.rng.bit_generator.state),
-            "memo": _jsonable(self.memo),
+            "rng": to_jsonable(self.rng.bit_generator.state),
+            "memo": to_jsonable(self.memo),
         }
 
     @classmethod
@@ -188,12 +188,12 @@ class SelectionState:
         return state
 
 
-def _jsonable(obj: Any) -> Any:
+def to_jsonable(obj: Any) -> Any:
     """Plain Python containers and scalars (numpy scalars/arrays converted)."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
+        return [to_jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, np.generic):
