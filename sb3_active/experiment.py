@@ -159,6 +159,7 @@ def read_experiment(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
 def _train_behavior_policy(config: ExperimentConfig, path: Path, progress_bar: bool) -> Path:
     """Train the behaviour policy of a ``policy: train`` recipe (SB3 online RL), saved at ``path``."""
     from sb3_active.data import make_env
+    from sb3_active.data.behavior import train_behavior_policy
     from sb3_active.zoo import _stock_algorithms, resolve_hyperparams
 
     recipe = config.dataset.collect
@@ -166,15 +167,22 @@ def _train_behavior_policy(config: ExperimentConfig, path: Path, progress_bar: b
     if path.is_file():
         return path
     env = make_env(config.env_id)
-    cls = _stock_algorithms()[recipe.train["algo"]]
-    kwargs = resolve_hyperparams(recipe.train["hyperparams"], int(env.action_space.shape[0]))
-    _say(f"Training a {recipe.train['algo']} behaviour policy on {config.env_id} for {recipe.train['steps']} steps")
-    model = cls("MlpPolicy", env, seed=recipe.seed, device="cpu", **kwargs)
-    model.learn(recipe.train["steps"], progress_bar=progress_bar)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    model.save(path)
+    act_dim = int(env.action_space.shape[0])
     env.close()
-    return path
+    kwargs = resolve_hyperparams(recipe.train["hyperparams"], act_dim)
+    _say(f"Training a {recipe.train['algo']} behaviour policy on {config.env_id} for {recipe.train['steps']} steps")
+    saved = train_behavior_policy(
+        config.env_id,
+        path.parent,
+        {path.stem: int(recipe.train["steps"])},
+        seed=recipe.seed,
+        eval_episodes=0,
+        progress_bar=progress_bar,
+        algo=_stock_algorithms()[recipe.train["algo"]],
+        device="cpu",
+        **kwargs,
+    )
+    return saved[path.stem]
 
 
 def ensure_dataset(

@@ -317,7 +317,8 @@ def test_train_behavior_then_collect_from_it(tmp_path) -> None:
     done = subprocess.run(cmd, capture_output=True, text=True, check=False)
     assert done.returncode == 0, done.stderr
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-    assert [r["level"] for r in log] == ["simple", "medium"] and log[1]["sac_training_steps"] == 300
+    assert [r["level"] for r in log] == ["simple", "medium"] and log[1]["training_steps"] == 300
+    assert log[0]["algorithm"] == "SAC"
     simple = SAC.load(out / "simple.zip")
     assert simple.num_timesteps == 150
     collect("Pendulum-v1", str(out / "medium.zip"), 50, "test/pendulum/trained-v0", seed=0)

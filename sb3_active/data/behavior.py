@@ -1,9 +1,10 @@
 """Training behaviour policies, for building datasets where no checkpoint is at hand.
 
-``train_behavior_policy`` trains SB3's ``SAC("MlpPolicy", env, seed=...)`` with
-default hyperparameters (the recipe of the mini-suite checkpoints) and saves a
-snapshot at each requested number of training steps, with a ``log.jsonl`` of
-their evaluation returns — the same layout ``benchmarks/make_datasets.sh`` reads.
+``train_behavior_policy`` trains SB3's ``SAC("MlpPolicy", env, seed=...)`` (or any
+SB3 algorithm) with default hyperparameters (the recipe of the mini-suite
+checkpoints) and saves a snapshot at each requested number of training steps, with
+a ``log.jsonl`` of their evaluation returns — the layout ``benchmarks/make_datasets.sh``
+reads. A zoo config's ``policy: train`` recipe uses it too.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 
@@ -44,29 +46,46 @@ def train_behavior_policy(
     seed: int = 0,
     eval_episodes: int = 10,
     progress_bar: bool = False,
-    **sac_kwargs: Any,
+    algo: type[BaseAlgorithm] | None = None,
+    **hyperparams: Any,
 ) -> dict[str, Path]:
-    """Train SAC on ``env_id`` and save ``<out_dir>/<level>.zip`` at each snapshot.
+    """Train ``algo`` (default SAC) on ``env_id`` and save ``<out_dir>/<level>.zip`` at each snapshot.
 
-    :param snapshots: level name -> SAC training steps, e.g. ``{"simple": 30_000, "medium": 90_000}``
-    :param eval_episodes: episodes (random starts) of the returns written to ``log.jsonl``
-    :param sac_kwargs: overrides of SAC's default hyperparameters
+    :param snapshots: level name -> training steps, e.g. ``{"simple": 30_000, "medium": 90_000}``;
+        the last snapshot is saved after ``learn`` returns, the others when training reaches them
+    :param eval_episodes: episodes (random starts) of the returns written to ``log.jsonl``;
+        0 skips the evaluation and the log
+    :param algo: an SB3 / sb3-contrib algorithm class (default ``SAC``)
+    :param hyperparams: overrides of the algorithm's default hyperparameters
     :return: level -> checkpoint path
     """
-    from stable_baselines3 import SAC
+    if algo is None:
+        from stable_baselines3 import SAC
+
+        algo = SAC
 
     if not snapshots or min(snapshots.values()) < 1:
         raise ValueError(f"snapshots must map level names to positive step counts, got {snapshots}")
+    if eval_episodes < 0:
+        raise ValueError(f"eval_episodes must be >= 0, got {eval_episodes}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     env = make_env(env_id)
-    model = SAC("MlpPolicy", env, seed=seed, **sac_kwargs)
-    callback = _SnapshotCallback(snapshots, out)
-    model.learn(max(snapshots.values()), callback=callback, progress_bar=progress_bar)
+    model = algo("MlpPolicy", env, seed=seed, **hyperparams)
+    ordered = sorted(snapshots.items(), key=lambda kv: kv[1])
+    callback = _SnapshotCallback(dict(ordered[:-1]), out)
+    model.learn(ordered[-1][1], callback=callback, progress_bar=progress_bar)
+    last_level = ordered[-1][0]
+    model.save(out / f"{last_level}.zip")
+    callback.saved[last_level] = out / f"{last_level}.zip"
+    env.close()
+    if eval_episodes == 0:
+        return callback.saved
     lines = []
-    for level, steps in sorted(snapshots.items(), key=lambda kv: kv[1]):
-        snapshot = SAC.load(callback.saved[level], device="cpu")
-        record: dict[str, Any] = {"level": level, "file": f"{level}.zip", "sac_training_steps": steps}
+    for level, steps in ordered:
+        snapshot = algo.load(callback.saved[level], device="cpu")
+        record: dict[str, Any] = {"level": level, "file": f"{level}.zip", "algorithm": algo.__name__,
+                                  "training_steps": steps}
         for mode, deterministic in (("deterministic", True), ("stochastic", False)):
             eval_env = make_env(env_id)
             eval_env.reset(seed=seed + 1000)
