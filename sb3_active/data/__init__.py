@@ -6,10 +6,12 @@ from sb3_active.data.errors import DatasetError
 from sb3_active.data.loading import flatten_batch, load_dataset
 from sb3_active.data.offline_data import OfflineData, fill_replay_buffer
 from sb3_active.data.reference import random_policy_value
+from sb3_active.data.wrappers import FrameStack1D, wrap_offline_data
 
 __all__ = [
     "DatasetError",
     "FixedResetSeed",
+    "FrameStack1D",
     "OfflineData",
     "collect",
     "dataset_exists",
@@ -19,4 +21,5 @@ __all__ = [
     "make_behavior_policy",
     "make_env",
     "random_policy_value",
+    "wrap_offline_data",
 ]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -50,14 +51,20 @@ def make_env(
     flatten: bool | None = None,
     fixed_reset_seed: int | None = None,
     render_mode: str | None = None,
+    wrappers: Sequence[tuple[Callable[..., gym.Env], Mapping[str, Any]]] = (),
     **kwargs: Any,
 ) -> gym.Env:
     """``gym.make`` plus the wrappers sb3-active's policies expect.
+
+    Wrapping order, inside out: ``gym.make`` (with the spec's own wrappers, e.g.
+    ``TimeLimit``), ``FlattenObservation``, each of ``wrappers`` in order, ``FixedResetSeed``.
 
     :param env: env id or spec (e.g. a Minari dataset's ``env_spec``)
     :param flatten: wrap in ``FlattenObservation``; ``None`` = when the observation
         space is a ``Dict``/``Tuple`` (same rule the data layer uses for the dataset)
     :param fixed_reset_seed: see ``FixedResetSeed``; ``None`` = stochastic starts
+    :param wrappers: ``(wrapper, kwargs)`` pairs, each applied as ``wrapper(env, **kwargs)``
+        (an ``OfflineData``'s ``env_wrappers``, see ``sb3_active.data.wrap_offline_data``)
     """
     _register_robotics()
     if render_mode is not None:
@@ -67,6 +74,8 @@ def make_env(
         flatten = needs_flattening(made.observation_space)
     if flatten:
         made = FlattenObservation(made)
+    for wrapper, wrapper_kwargs in wrappers:
+        made = wrapper(made, **dict(wrapper_kwargs))
     if fixed_reset_seed is not None:
         made = FixedResetSeed(made, fixed_reset_seed)
     return made

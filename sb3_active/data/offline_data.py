@@ -57,6 +57,10 @@ class OfflineData:
     :param flatten_observations: whether the env's observations must be wrapped in
         ``FlattenObservation`` to match ``observations`` (``Dict`` spaces)
     :param metadata: free-form dataset metadata (behaviour policy, ref scores, ...)
+    :param env_wrappers: ``(wrapper, kwargs)`` pairs the observations were recorded (or
+        replayed, see ``sb3_active.data.wrap_offline_data``) through, in order from the
+        innermost; ``make_env`` applies them, each as ``wrapper(env, **kwargs)``, after
+        ``FlattenObservation`` and before ``FixedResetSeed``
     """
 
     observations: np.ndarray
@@ -73,6 +77,7 @@ class OfflineData:
     eval_env_spec: Any = None
     flatten_observations: bool = False
     metadata: dict[str, Any] = field(default_factory=dict)
+    env_wrappers: tuple = ()
 
     def __post_init__(self) -> None:
         n = len(self.observations)
@@ -248,6 +253,9 @@ class OfflineData:
     ) -> gym.Env:
         """Recover the dataset's environment with the wrappers its observations need.
 
+        Inside out: the spec's env (with its ``TimeLimit``), ``FlattenObservation`` if
+        ``flatten_observations``, each of ``env_wrappers``, then ``FixedResetSeed``.
+
         :param eval: use the dataset's evaluation env spec when it has one
         :param fixed_reset_seed: if given, every ``reset()`` without an explicit seed
             resets with this seed (the paper's fixed initial state)
@@ -266,13 +274,18 @@ class OfflineData:
             flatten=self.flatten_observations,
             fixed_reset_seed=fixed_reset_seed,
             render_mode=render_mode,
+            wrappers=self.env_wrappers,
             **kwargs,
         )
 
     def __repr__(self) -> str:
+        wrappers = ""
+        if self.env_wrappers:
+            names = ", ".join(getattr(w, "__name__", type(w).__name__) for w, _ in self.env_wrappers)
+            wrappers = f", env_wrappers=[{names}]"
         return (
             f"OfflineData('{self.dataset_id}', transitions={self.n_transitions}, episodes={self.n_episodes}, "
-            f"obs_dim={self.obs_dim}, act_dim={self.act_dim})"
+            f"obs_dim={self.obs_dim}, act_dim={self.act_dim}{wrappers})"
         )
 
 
