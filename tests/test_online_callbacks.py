@@ -156,6 +156,23 @@ def test_learn_accepts_callbacks_like_sb3_and_copies_them_per_lineage(tmp_path, 
     run.close()
 
 
+def test_learn_accepts_a_mapping_of_callbacks_per_lineage(tmp_path):
+    ckpt = tmp_path / "ckpt"
+    everyone = CheckpointCallback(save_freq=TRAIN, save_path=str(ckpt / "all"), name_prefix="m")
+    only_b = CheckpointCallback(save_freq=TRAIN, save_path=str(ckpt / "own"), name_prefix="m")
+    run = selector({"a": sac(0), "b": sac(1)}, tmp_path, callbacks=[everyone])
+    with pytest.raises(CallbackError, match=r"lineage names this run does not have: \['c'\]"):
+        run.learn(4 * (TRAIN + EVAL), callback={"c": only_b})
+    with pytest.raises(CallbackError, match="under lineage 'b' is a SelectionCallback"):
+        run.learn(4 * (TRAIN + EVAL), callback={"b": SelectionCallback()})
+    assert run.ledger is None  # refused before anything was spent
+    run.learn(4 * (TRAIN + EVAL), callback={"b": [only_b]})
+    assert sorted(p.name for p in (ckpt / "all").iterdir()) == ["a", "b"]  # run-wide callbacks: every lineage
+    assert [p.name for p in (ckpt / "own").iterdir()] == ["b"]  # the mapped one: lineage b only
+    assert sorted(p.name for p in (ckpt / "own" / "b").iterdir()) == [f"m_{TRAIN}_steps.zip", f"m_{2 * TRAIN}_steps.zip"]
+    run.close()
+
+
 def test_stop_training_callback_ends_the_iteration_early_and_charges_what_was_spent(tmp_path):
     n_iterations, train = 3, 120  # an episode is 50 steps: the first iteration stops after 50 transitions
     run = selector([sac()], tmp_path, train_steps=train)

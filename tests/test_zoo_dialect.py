@@ -173,9 +173,9 @@ def test_normalize_on_a_stock_algorithm_is_refused(tmp_path: Path):
     ("hyperparams", "message"),
     [
         ("{n_envs: 2}", r"n_envs'.*2 parallel envs are not supported"),
-        ("{frame_stack: 4}", r"frame_stack'.*not applied per candidate.*dataset's own env"),
-        ("{env_wrapper: [{rl_zoo3.wrappers.HistoryWrapper: {horizon: 2}}]}", r"env_wrapper'.*not applied"),
-        ("{callback: [rl_zoo3.callbacks.ParallelTrainCallback]}", r"callback'.*ActiveO2O.learn\(callback="),
+        ("{vec_env_wrapper: [rl_zoo3.wrappers.VecForceResetWrapper]}", r"vec_env_wrapper'.*VecEnv wrappers are not"),
+        ("{env_wrapper: [{rl_zoo3.wrappers.HistoryWrapper: {horizon: 2}}]}", r"env_wrapper\[0\]'.*cannot import"),
+        ("{callback: [rl_zoo3.callbacks.ParallelTrainCallback]}", r"callback\[0\]'.*cannot import module 'rl_zoo3"),
         ("{train_freq: [1, episodes]}", r"train_freq'.*bad train_freq"),
         ("{replay_buffer_class: MyBuffer}", r"unknown replay buffer class 'MyBuffer'.*HerReplayBuffer"),
         ("{noise_type: pink}", r"unknown noise_type 'pink'. Allowed: normal, ornstein-uhlenbeck"),

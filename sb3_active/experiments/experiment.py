@@ -21,7 +21,14 @@ from typing import Any
 from sb3_active.errors import ConfigError, ExperimentError
 from sb3_active.experiments.layout import RunPaths, read_experiment, run_paths, write_json
 from sb3_active.experiments.parallel import Job, run_jobs
-from sb3_active.experiments.zoo import CandidateSpec, ExperimentConfig, algorithm_registry, build_model
+from sb3_active.experiments.zoo import (
+    CandidateSpec,
+    ExperimentConfig,
+    algorithm_registry,
+    build_callbacks,
+    build_model,
+    resolve_env_wrappers,
+)
 
 __all__ = [
     "ExperimentError",
@@ -40,7 +47,7 @@ __all__ = [
 ]
 
 #: config keys that decide what pretraining produces (a run dir with other values is refused)
-PRETRAIN_KEYS = ("env_id", "dataset", "candidates", "device")
+PRETRAIN_KEYS = ("env_id", "dataset", "env_wrappers", "candidates", "device")
 #: config keys that decide the online stage (a finished stage with other values is refused)
 ONLINE_KEYS = (
     "budget", "train_steps", "eval_steps", "eval_episodes", "rule", "rule_kwargs", "fixed_reset_seed", "pseudo_value"
@@ -308,7 +315,40 @@ def ensure_dataset(
             f"{config.path}: key '{config.name}.env_id' is {config.env_id!r} but dataset '{spec.id}' was "
             f"collected on {recorded!r}. Fix: set env_id: {recorded} or use a dataset of {config.env_id}."
         )
-    return data
+    try:
+        return wrapped_data(data, config.env_wrappers)  # refused here, before anything is trained
+    except DatasetError as exc:
+        raise ExperimentError(f"{config.path}: key '{config.name}.env_wrapper': {exc}") from None
+
+
+#: wrapped datasets of this process, by (dataset object, wrappers): a job wraps once, not once per call
+_WRAPPED: dict[tuple[int, str], Any] = {}
+
+
+def wrapped_data(data: Any, env_wrappers: Any) -> Any:
+    """``data`` as recorded through the experiment's ``env_wrappers`` (``ExperimentConfig.env_wrappers`` or its
+    ``to_dict()`` list): ``sb3_active.data.wrap_offline_data``, whose result also wraps ``make_env``.
+    ``data`` itself when there are none.
+
+    :raises DatasetError: a wrapper that cannot be replayed on the data (it names the wrapper and the fix)
+    """
+    if not env_wrappers:
+        return data
+    from sb3_active.data import wrap_offline_data
+
+    key = (id(data), json.dumps(list(env_wrappers), sort_keys=True, default=str))
+    cached = _WRAPPED.get(key)
+    if cached is None or cached[0] is not data:
+        cached = (data, wrap_offline_data(data, resolve_env_wrappers(env_wrappers)))
+        _WRAPPED[key] = cached
+    return cached[1]
+
+
+def _load_job_data(dataset_id: str, env_wrappers: Any) -> Any:
+    """What a job (a worker process) learns from: the dataset, through the experiment's env wrappers."""
+    from sb3_active.data import load_dataset
+
+    return wrapped_data(load_dataset(dataset_id), env_wrappers)
 
 
 def online_iterations(config: ExperimentConfig, data: Any) -> tuple[int, int]:
@@ -371,6 +411,7 @@ def pretrain_candidate(
     device: str = "auto",
     progress: Callable[[int], None] | None = None,
     fine_tune_horizon: int = 0,
+    env_wrappers: Any = (),
 ) -> dict[str, Any]:
     """Job: build candidate ``spec`` on the dataset's env, pretrain it offline, save it atomically.
 
@@ -382,14 +423,14 @@ def pretrain_candidate(
     :param fine_tune_horizon: ``N · train_steps``, the most fine-tuning the online budget can give the
         lineage: a learning-rate schedule (``lin_...``) then spans the lineage's whole life, pretraining
         steps + this (``sb3_active.callbacks.schedule``), and the online stage continues it
+    :param env_wrappers: the experiment's env wrappers (``ExperimentConfig.to_dict()["env_wrappers"]``)
     :return: summary ``{"name", "algo", "seed", "pretrain_steps", "seconds", "model_path"}``
     """
-    from sb3_active.data import load_dataset
     from sb3_active.offline import pretrain
     from sb3_active.storage import atomic_write
 
     candidate = CandidateSpec.from_dict(spec)
-    data = load_dataset(dataset_id)
+    data = _load_job_data(dataset_id, env_wrappers)
     env = data.make_env(eval=False)
     model = build_model(candidate, env, seed=seed, tensorboard_log=tensorboard_log, device=device)
     start = time.perf_counter()
@@ -517,9 +558,8 @@ def pretrain_candidates(
             summaries[i] = {**info["summary"], "skipped": True}
             continue
         if fine_tune_horizon is None:
-            from sb3_active.data import load_dataset
-
-            fine_tune_horizon = online_iterations(config, load_dataset(_dataset_ref(config)))[0] * config.train_steps
+            data = _load_job_data(_dataset_ref(config), config.env_wrappers)
+            fine_tune_horizon = online_iterations(config, data)[0] * config.train_steps
         jobs.append(
             Job(
                 name=f"pretrain {candidate.name}",
@@ -532,6 +572,7 @@ def pretrain_candidates(
                     "tensorboard_log": str((paths.tensorboard / "pretrain" / candidate.name).resolve()),
                     "device": config.device,
                     "fine_tune_horizon": fine_tune_horizon,
+                    "env_wrappers": [dict(w) for w in config.env_wrappers],
                 },
             )
         )
@@ -647,7 +688,9 @@ def select(
         f"Online stage: rule '{config.rule}', budget {config.budget} transitions = {n_iterations} "
         f"iterations of {config.train_steps} train + {eval_cost} eval"
     )
-    selector.learn(config.budget, progress_bar=progress_bar)
+    # the candidates' zoo callbacks (``callback:``), one fresh set per lineage (save paths moved per lineage)
+    zoo_callbacks = {c.name: build_callbacks(c) for c in config.candidates if c.callbacks}
+    selector.learn(config.budget, progress_bar=progress_bar, callback=zoo_callbacks or None)
     return selector
 
 
@@ -668,18 +711,21 @@ def record_lineage_job(
 
     :return: ``{"name", "index", "values": [v_0..v_N], ...}`` also written to ``out_path``
     """
-    from sb3_active.data import load_dataset
+    from sb3_active.callbacks.user import copy_for_lineage
     from sb3_active.offline import set_offline_data
     from sb3_active.online.checks import dataset_env_factories
+    from sb3_active.online.lineage import safe_dirname
     from sb3_active.online.recording import record_lineage
 
     candidate = CandidateSpec.from_dict(spec)
-    data = load_dataset(config["dataset"]["id"])
+    data = _load_job_data(config["dataset"]["id"], config.get("env_wrappers"))
     cls = algorithm_registry()[candidate.algo]
     env = data.make_env(eval=False, fixed_reset_seed=config["fixed_reset_seed"])
     model = cls.load(model_path, env=env, device=config["device"])
     set_offline_data(model, data)
     callback = _progress_callback(progress, n_iterations * config["train_steps"])
+    # the candidate's zoo callbacks, one fresh set for its lineage, save paths under <path>/<lineage>, as live
+    callbacks = [copy_for_lineage(c, safe_dirname(index, candidate.name)) for c in build_callbacks(candidate)]
     train_env, eval_env = dataset_env_factories(data, config["fixed_reset_seed"])
     start = time.perf_counter()
     result = record_lineage(
@@ -695,7 +741,7 @@ def record_lineage_job(
         lineage_index=index,
         name=candidate.name,
         tensorboard_log=tensorboard_log,
-        callbacks=() if callback is None else (callback,),
+        callbacks=[*callbacks, *(() if callback is None else (callback,))],
         true_eval_episodes=true_eval_episodes,
     )
     record = {

@@ -38,14 +38,19 @@ An entry of rl-baselines3-zoo's ``hyperparams/*.yml`` can be pasted unchanged as
 ``n_timesteps`` is ignored with a :class:`ConfigWarning`, ``normalize`` maps to observation
 normalisation with the dataset's statistics, ``n_envs: 1`` is accepted and more refused,
 ``train_freq: [1, "episode"]``, ``replay_buffer_class`` / ``replay_buffer_kwargs`` and
-``policy_kwargs`` strings are read as the zoo reads them; ``env_wrapper``, ``frame_stack`` and
-``callback`` are refused (with the reason) unless empty: see :func:`_map_zoo_keys`.
+``policy_kwargs`` strings are read as the zoo reads them; ``env_wrapper`` and ``frame_stack`` wrap
+the experiment's env *and* its offline data (the data is replayed through the wrappers,
+``sb3_active.data.wrap_offline_data``), so every candidate of an experiment must agree on them;
+``callback`` builds the zoo's callbacks for each lineage of that candidate; ``vec_env_wrapper`` is
+refused (each lineage runs one plain env): see :func:`_map_zoo_keys`, :func:`parse_env_wrappers`
+and :func:`parse_callbacks`.
 """
 
 from __future__ import annotations
 
 import ast
 import hashlib
+import importlib
 import inspect
 import itertools
 import json
@@ -77,11 +82,15 @@ __all__ = [
     "DatasetSpec",
     "ExperimentConfig",
     "algorithm_registry",
+    "build_callbacks",
     "build_model",
     "hyperparameter_names",
     "load_config",
     "load_configs",
+    "parse_callbacks",
+    "parse_env_wrappers",
     "parse_policy_kwargs",
+    "resolve_env_wrappers",
     "stock_algorithms",
 ]
 
@@ -352,6 +361,9 @@ class CandidateSpec:
     :param hyperparams: constructor keyword arguments (grid multipliers already resolved)
     :param grid_point: the grid values that produced this candidate, as written (for reports)
     :param pretrain_steps: offline gradient steps
+    :param callbacks: the zoo's ``callback`` key, ``({"class": "module.Class", "kwargs": {...}}, ...)``:
+        SB3 callbacks built afresh for each lineage of this candidate (:func:`build_callbacks`) and run
+        on each of its fine-tuning iterations (not during offline pretraining)
     """
 
     name: str
@@ -360,9 +372,10 @@ class CandidateSpec:
     hyperparams: dict[str, Any]
     grid_point: dict[str, Any]
     pretrain_steps: int
+    callbacks: tuple[dict[str, Any], ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d = {
             "name": self.name,
             "algo": self.algo,
             "policy": self.policy,
@@ -370,6 +383,9 @@ class CandidateSpec:
             "grid_point": self.grid_point,
             "pretrain_steps": self.pretrain_steps,
         }
+        if self.callbacks:  # only when set: the specs (and fingerprints) of existing run dirs stay the same
+            d["callbacks"] = [dict(c) for c in self.callbacks]
+        return d
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> CandidateSpec:
@@ -380,6 +396,7 @@ class CandidateSpec:
             hyperparams=dict(d["hyperparams"]),
             grid_point=dict(d["grid_point"]),
             pretrain_steps=int(d["pretrain_steps"]),
+            callbacks=tuple(dict(c) for c in d.get("callbacks") or ()),
         )
 
 
@@ -394,6 +411,10 @@ class ExperimentConfig:
 
     :param eval_time_limit: the env's time limit in steps (Gymnasium's registry), read by the loader
         when ``eval_episodes`` is set; not a YAML key
+    :param env_wrappers: the experiment's ``env_wrapper`` and ``frame_stack`` (or its candidates', which
+        must agree), ``({"class": "module.Class", "kwargs": {...}}, ...)`` innermost first: the env every
+        lineage runs on and the offline data every candidate learns from are both wrapped
+        (:func:`resolve_env_wrappers`, ``sb3_active.data.wrap_offline_data``)
     """
 
     name: str
@@ -412,6 +433,7 @@ class ExperimentConfig:
     pseudo_value: float | None = None
     device: str = "auto"
     eval_time_limit: int | None = None
+    env_wrappers: tuple[dict[str, Any], ...] = ()
 
     @property
     def eval_cost(self) -> int:
@@ -454,13 +476,15 @@ class ExperimentConfig:
             "fixed_reset_seed": self.fixed_reset_seed,
             "pseudo_value": self.pseudo_value,
             "device": self.device,
+            # only when set: the fingerprints of existing run dirs stay the same
+            **({"env_wrappers": [dict(w) for w in self.env_wrappers]} if self.env_wrappers else {}),
         }
 
     def fingerprint(self, keys: tuple[str, ...] | None = None) -> str:
         """Short hash of the config (or of some of its keys), to refuse a run dir made by another config."""
         d = self.to_dict()
-        if keys is not None:
-            d = {k: d[k] for k in keys}
+        if keys is not None:  # a key left out of to_dict when unset (env_wrappers) is left out here too
+            d = {k: d[k] for k in keys if k in d}
         blob = json.dumps(d, sort_keys=True, default=str).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
@@ -485,6 +509,8 @@ _TOP_KEYS = {
     "fixed_reset_seed": "reset seed of the downstream task (null = stochastic starts)",
     "pseudo_value": "v_R, the random-policy value (null = measured)",
     "device": "torch device for every model",
+    "env_wrapper": "rl-zoo env_wrapper: wrappers of the env and of the offline data, for every candidate",
+    "frame_stack": "rl-zoo frame_stack: stack this many observations (env and offline data)",
 }
 _DATASET_KEYS = ("id", "download", "collect")
 _COLLECT_KEYS = ("policy", "n_steps", "seed", "deterministic", "action_noise", "train")
@@ -544,6 +570,138 @@ class ConfigWarning(UserWarning):
     """A config key is accepted but has no effect here (e.g. the zoo's ``n_timesteps``)."""
 
 
+#: the wrapper ``frame_stack: n`` maps to (SB3's ``VecFrameStack`` layout on one env)
+FRAME_STACK_CLASS = "sb3_active.data.wrappers.FrameStack1D"
+
+
+def _import_object(v: _Validator, key: str, path: Any) -> Any:
+    """``"package.module.Name"`` -> the object, as rl-zoo imports its wrappers and callbacks."""
+    path = v.string(key, path)
+    module, _, attr = path.rpartition(".")
+    if not module or not attr:
+        raise v.error(key, f"{path!r} is not an import path", "a dotted path such as 'module.ClassName'")
+    try:
+        imported = importlib.import_module(module)
+    except ImportError as exc:
+        raise v.error(
+            key, f"cannot import module '{module}' for {path!r} ({exc}); install the package that provides it"
+        ) from None
+    if not hasattr(imported, attr):
+        raise v.error(key, f"module '{module}' has no attribute '{attr}'")
+    return getattr(imported, attr)
+
+
+def _zoo_class_list(v: _Validator, key: str, value: Any) -> list[tuple[str, str, dict[str, Any]]]:
+    """rl-zoo's syntax for wrappers and callbacks -> ``[(key, "module.Class", kwargs), ...]``.
+
+    As the zoo's ``get_wrapper_class`` / ``get_callback_list`` read it: one ``"module.Class"``, a
+    ``{"module.Class": {kwargs}}`` mapping with one key, or a list of either (applied in order).
+    """
+    if value in (None, "", [], {}):
+        return []
+    items = value if isinstance(value, list) else [value]
+    out: list[tuple[str, str, dict[str, Any]]] = []
+    for k, item in enumerate(items):
+        ikey = f"{key}[{k}]" if isinstance(value, list) else key
+        if isinstance(item, str):
+            out.append((ikey, v.string(ikey, item), {}))
+        elif isinstance(item, Mapping) and len(item) == 1:
+            ((path, kwargs),) = item.items()
+            kwargs = {} if kwargs is None else dict(v.mapping(f"{ikey}.{path}", kwargs))
+            out.append((ikey, v.string(ikey, path), kwargs))
+        else:
+            raise v.error(
+                ikey,
+                f"must be 'module.Class' or a one-key mapping {{module.Class: {{kwargs}}}}, got {item!r}",
+            )
+    return out
+
+
+def _check_kwargs(v: _Validator, key: str, target: Any, kwargs: Mapping[str, Any], leading: int) -> None:
+    """``kwargs`` must fit ``target``'s signature (after ``leading`` positional arguments, e.g. the env)."""
+    try:
+        signature = inspect.signature(target)
+    except (TypeError, ValueError):  # builtins without a signature: checked when built
+        return
+    try:
+        signature.bind(*([None] * leading), **kwargs)
+    except TypeError as exc:
+        raise v.error(key, f"arguments {dict(kwargs)} do not fit {getattr(target, '__name__', target)}: {exc}") from None
+
+
+def parse_env_wrappers(v: _Validator, key: str, env_wrapper: Any, frame_stack: Any) -> tuple[dict[str, Any], ...]:
+    """rl-zoo's ``env_wrapper`` and ``frame_stack`` -> ``({"class", "kwargs"}, ...)``, innermost first.
+
+    ``env_wrapper`` entries are ``gym.Wrapper`` classes (or callables ``f(env, **kwargs) -> env``),
+    imported and their arguments checked here; ``frame_stack: n`` (n > 1) appends
+    ``FrameStack1D(n_stack=n)``, the layout SB3's ``VecFrameStack`` gives the zoo, outermost as there.
+    Whether each wrapper can be replayed on the offline data (it may change observations and end
+    episodes, never actions or rewards) is checked when the dataset is loaded, before any training.
+    """
+    import gymnasium as gym
+
+    out: list[dict[str, Any]] = []
+    for ikey, path, kwargs in _zoo_class_list(v, key + ".env_wrapper", env_wrapper):
+        target = _import_object(v, ikey, path)
+        if isinstance(target, type) and not issubclass(target, gym.Wrapper):
+            raise v.error(ikey, f"{path} is not a gymnasium.Wrapper (VecEnv wrappers go in vec_env_wrapper)")
+        if not callable(target):
+            raise v.error(ikey, f"{path} is not a wrapper class or a callable")
+        _check_kwargs(v, ikey, target, kwargs, leading=1)
+        out.append({"class": path, "kwargs": kwargs})
+    if frame_stack is not None and frame_stack is not False:
+        n_stack = v.integer(key + ".frame_stack", frame_stack, minimum=1)
+        if n_stack > 1:
+            out.append({"class": FRAME_STACK_CLASS, "kwargs": {"n_stack": n_stack}})
+    return tuple(out)
+
+
+def resolve_env_wrappers(entries: Any) -> list[tuple[Any, dict[str, Any]]]:
+    """``ExperimentConfig.env_wrappers`` (or its ``to_dict()`` list) -> ``[(wrapper, kwargs), ...]`` for
+    ``sb3_active.data.wrap_offline_data``."""
+    out = []
+    for entry in entries or ():
+        module, _, attr = entry["class"].rpartition(".")
+        out.append((getattr(importlib.import_module(module), attr), dict(entry["kwargs"])))
+    return out
+
+
+def parse_callbacks(v: _Validator, key: str, value: Any) -> tuple[dict[str, Any], ...]:
+    """rl-zoo's ``callback`` key -> ``({"class", "kwargs"}, ...)``, each built once here to check it.
+
+    Every entry must be an SB3 ``BaseCallback`` subclass; one that steps an env of its own
+    (``EvalCallback``) is refused, as ``ActiveO2O`` refuses it (``sb3_active.callbacks.user``).
+    """
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sb3_active.callbacks.user import check_user_callbacks
+    from sb3_active.errors import CallbackError
+
+    out: list[dict[str, Any]] = []
+    for ikey, path, kwargs in _zoo_class_list(v, key, value):
+        target = _import_object(v, ikey, path)
+        if not (isinstance(target, type) and issubclass(target, BaseCallback)):
+            raise v.error(ikey, f"{path} is not a stable_baselines3 BaseCallback subclass")
+        _check_kwargs(v, ikey, target, kwargs, leading=0)
+        try:
+            check_user_callbacks([target(**kwargs)])
+        except CallbackError as exc:
+            raise v.error(ikey, str(exc).rstrip(".")) from None
+        except Exception as exc:  # noqa: BLE001 - the callback's own constructor refused its arguments
+            raise v.error(ikey, f"{path}({kwargs}) failed: {type(exc).__name__}: {exc}") from None
+        out.append({"class": path, "kwargs": kwargs})
+    return tuple(out)
+
+
+def build_callbacks(spec: CandidateSpec) -> list[Any]:
+    """Fresh instances of a candidate's zoo callbacks (``spec.callbacks``), for one lineage."""
+    out = []
+    for entry in spec.callbacks:
+        module, _, attr = entry["class"].rpartition(".")
+        out.append(getattr(importlib.import_module(module), attr)(**entry["kwargs"]))
+    return out
+
+
 #: keys of the zoo's ``normalize`` mapping (``VecNormalize``'s arguments)
 _NORMALIZE_KEYS = ("norm_obs", "norm_reward", "gamma", "clip_obs", "clip_reward", "epsilon", "training")
 
@@ -559,9 +717,10 @@ def _map_zoo_keys(
       ``normalize_observations``), fixed for the candidate's life; reward normalisation is not applied
       (warning); stock SB3 algorithms have no such option here and are refused;
     * ``n_envs: 1`` is accepted, more is refused (one env per lineage, every transition charged);
-    * ``env_wrapper``/``vec_env_wrapper``/``frame_stack``/``callback``: accepted when empty; otherwise
-      refused with the reason (a candidate's env is the dataset's env; callbacks go to ``ActiveO2O.learn``);
-    * ``policy`` is taken out by the caller (it is the candidate's policy).
+    * ``vec_env_wrapper``: accepted when empty, otherwise refused with the reason (each lineage runs one
+      plain ``gym.Env``; ``frame_stack`` is the zoo's VecFrameStack);
+    * ``policy``, ``env_wrapper``, ``frame_stack`` and ``callback`` are taken out by the caller
+      (:func:`parse_env_wrappers`, :func:`parse_callbacks`).
 
     :return: the hyperparameters with the zoo keys replaced by constructor arguments
     """
@@ -588,23 +747,14 @@ def _map_zoo_keys(
                 )
         elif name == "normalize":
             out.update(_map_normalize(v, key, value, cls, algo, fixed))
-        elif name in ("env_wrapper", "vec_env_wrapper", "frame_stack"):
-            if value in (None, [], {}, "") or (name == "frame_stack" and value == 1):
-                continue
-            raise v.error(
-                key,
-                f"not applied per candidate: every candidate pretrains on the dataset's observations and is "
-                f"fine-tuned on the dataset's own env (with the wrappers it was recorded with), so a {name} "
-                "that changes observations, actions or rewards would make the data and the env disagree. "
-                "Remove the key, or record the dataset through the wrapper (sb3-active collect on a wrapped env)",
-            )
-        elif name == "callback":
+        elif name == "vec_env_wrapper":
             if value in (None, [], {}, ""):
                 continue
             raise v.error(
                 key,
-                "per-candidate training callbacks are not run by a YAML experiment: the selection rule decides "
-                "when each lineage trains. Remove the key; in Python, pass callbacks to ActiveO2O.learn(callback=...)",
+                "VecEnv wrappers are not applied: each lineage fine-tunes and is evaluated on one plain gym.Env "
+                "(so that every transition is charged and a run replays on a curve bank). Use env_wrapper with "
+                "gymnasium wrappers, or frame_stack for VecFrameStack; remove the key",
             )
         else:
             out[name] = value
@@ -780,8 +930,17 @@ def _format_token(value: Any) -> str:
 
 
 def _expand_candidates(
-    v: _Validator, raw: Any, default_pretrain_steps: int | None, registry: dict[str, type]
+    v: _Validator,
+    raw: Any,
+    default_pretrain_steps: int | None,
+    registry: dict[str, type],
+    entry_wrappers: list[tuple[str, tuple[dict[str, Any], ...]]] | None = None,
 ) -> list[CandidateSpec]:
+    """The candidate entries, expanded over their grids, validated.
+
+    :param entry_wrappers: filled with ``(entry key, env wrappers)`` of every entry whose hyperparams
+        set ``env_wrapper`` / ``frame_stack`` (reconciled across entries by the caller)
+    """
     if not isinstance(raw, list) or not raw:
         raise v.error("candidates", "must be a non-empty list of {algo, hyperparams, grid, ...} entries")
     specs: list[CandidateSpec] = []
@@ -809,6 +968,13 @@ def _expand_candidates(
                     f"'{zoo_policy}' contradicts {ekey}.policy '{entry['policy']}'; keep one of them",
                 )
             policy = zoo_policy
+        if "env_wrapper" in fixed or "frame_stack" in fixed:
+            wrappers = parse_env_wrappers(
+                v, f"{ekey}.hyperparams", fixed.pop("env_wrapper", None), fixed.pop("frame_stack", None)
+            )
+            if entry_wrappers is not None:
+                entry_wrappers.append((ekey, wrappers))
+        callbacks = parse_callbacks(v, f"{ekey}.hyperparams.callback", fixed.pop("callback", None))
         grid = dict(v.mapping(f"{ekey}.grid", entry.get("grid") or {}))
         # an axis "a+b" sets hyperparameters a and b together (e.g. both learning rates of Cal-QL)
         axis_members = {gname: [m.strip() for m in str(gname).split("+")] for gname in grid}
@@ -875,6 +1041,7 @@ def _expand_candidates(
                         hyperparams=hyper,
                         grid_point=point,
                         pretrain_steps=pretrain_steps,
+                        callbacks=callbacks,
                     )
                 )
     # unique names
@@ -979,6 +1146,41 @@ def _registered_time_limit(v: _Validator, env_id: str) -> int:
     return int(limit)
 
 
+def _experiment_env_wrappers(
+    v: _Validator, raw: Mapping[str, Any], entry_wrappers: list[tuple[str, tuple[dict[str, Any], ...]]], n_entries: int
+) -> tuple[dict[str, Any], ...]:
+    """The one set of env wrappers of an experiment: its own ``env_wrapper``/``frame_stack``, or its entries'.
+
+    Candidates of one experiment are compared on one downstream task and charged on one env, so they share
+    one wrapped env and one wrapped dataset: entries that set wrappers must agree with each other and with
+    the experiment's; entries that set none take the experiment's (or, without one, the others').
+    """
+    top_given = "env_wrapper" in raw or "frame_stack" in raw
+    top = parse_env_wrappers(v, "", raw.get("env_wrapper"), raw.get("frame_stack")) if top_given else None
+    if top is None and not entry_wrappers:
+        return ()
+    reference_key, reference = ("env_wrapper/frame_stack", top) if top is not None else entry_wrappers[0]
+    for ekey, wrappers in entry_wrappers:
+        if wrappers != reference:
+            raise v.error(
+                f"{ekey}.hyperparams.env_wrapper",
+                f"{list(wrappers)} differs from {reference_key.split('.')[0]}'s {list(reference)}: every candidate of "
+                "an experiment runs on one env and learns from one dataset (they are compared on one task), so "
+                "they share one env_wrapper/frame_stack. Set the same wrappers on every entry, or set them once "
+                "at the experiment level",
+            )
+    if top is None and reference and len(entry_wrappers) < n_entries:
+        with_keys = {ekey for ekey, _ in entry_wrappers}
+        missing = next(f"candidates[{e}]" for e in range(n_entries) if f"candidates[{e}]" not in with_keys)
+        raise v.error(
+            f"{missing}.hyperparams",
+            f"sets no env_wrapper/frame_stack while {entry_wrappers[0][0]} does: every candidate of an experiment "
+            "runs on one wrapped env and learns from one wrapped dataset. Set the same wrappers on every entry, "
+            "or once at the experiment level (env_wrapper: / frame_stack: next to env_id)",
+        )
+    return reference
+
+
 def _parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type]) -> ExperimentConfig:
     v = _Validator(path, name)
     if not isinstance(raw, Mapping):
@@ -990,7 +1192,9 @@ def _parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type])
     env_id = v.string("env_id", raw["env_id"])
     dataset = _parse_dataset(v, raw["dataset"])
     default_pretrain = raw.get("pretrain_steps")
-    candidates = _expand_candidates(v, raw["candidates"], default_pretrain, registry)
+    entry_wrappers: list[tuple[str, tuple[dict[str, Any], ...]]] = []
+    candidates = _expand_candidates(v, raw["candidates"], default_pretrain, registry, entry_wrappers)
+    env_wrappers = _experiment_env_wrappers(v, raw, entry_wrappers, len(raw["candidates"]))
     budget = v.integer("budget", raw["budget"], minimum=1)
     train_steps = v.integer("train_steps", raw["train_steps"], minimum=1)
     eval_steps = v.integer("eval_steps", raw["eval_steps"], minimum=1)
@@ -1030,6 +1234,7 @@ def _parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type])
         pseudo_value=pseudo_value,
         device=device,
         eval_time_limit=None if eval_episodes is None else _registered_time_limit(v, env_id),
+        env_wrappers=env_wrappers,
     )
     iteration = train_steps + config.eval_cost
     if config.n_iterations < 1:

@@ -546,7 +546,9 @@ class ActiveO2O:
             ``SelectionCallback`` s too), for this call: each lineage gets its own copy, applied to each of its
             iterations, its save paths moved under ``<path>/<lineage>/``. A callback that stops training ends
             that iteration early (what it took is charged; it is still evaluated); a callback stepping an env of
-            its own (``EvalCallback``) is refused before anything is spent (``sb3_active.callbacks.user``)
+            its own (``EvalCallback``) is refused before anything is spent (``sb3_active.callbacks.user``).
+            A mapping ``{lineage name: callback(s)}`` applies SB3 callbacks to those lineages only (what a
+            YAML experiment does with a candidate's zoo ``callback:`` key)
         :return: a fresh model holding the policy the rule returns (the best estimate, for most rules)
         """
         self.manager.run(budget, progress_bar=progress_bar, callback=callback)

@@ -62,7 +62,8 @@ def dataset_env_factories(data: Any, fixed_reset_seed: int | None) -> tuple[EnvF
     """The training and evaluation env factories of an ``OfflineData``: the env it was recorded on.
 
     Built from the dataset's env specs, as picklable ``functools.partial`` s with no dataset inside
-    (factories are pickled into the run dir): the training env starts episodes as the env does; the
+    (factories are pickled into the run dir), with the data's ``env_wrappers`` (the wrappers its
+    observations were replayed through): the training env starts episodes as the env does; the
     evaluation env (``data.eval_env_spec`` if the dataset records one, else its env spec) resets
     with ``fixed_reset_seed`` (``None``: stochastic starts).
     """
@@ -74,9 +75,10 @@ def dataset_env_factories(data: Any, fixed_reset_seed: int | None) -> tuple[EnvF
             "Fix: pass env='<env id>' or env=<zero-argument factory>."
         )
     eval_spec = data.eval_env_spec if data.eval_env_spec is not None else data.env_spec
-    train = functools.partial(make_env, data.env_spec, flatten=data.flatten_observations)
+    wrappers = tuple(getattr(data, "env_wrappers", ()))  # the wrappers the data was replayed through
+    train = functools.partial(make_env, data.env_spec, flatten=data.flatten_observations, wrappers=wrappers)
     evaluation = functools.partial(
-        make_env, eval_spec, flatten=data.flatten_observations, fixed_reset_seed=fixed_reset_seed
+        make_env, eval_spec, flatten=data.flatten_observations, fixed_reset_seed=fixed_reset_seed, wrappers=wrappers
     )
     return train, evaluation
 

@@ -206,6 +206,29 @@ class ActiveSelectionManager:
         check_user_callbacks(sb3)
         return [c for c in items if isinstance(c, SelectionCallback)], sb3
 
+    def _call_callbacks(
+        self, callback: Any
+    ) -> tuple[list[SelectionCallback], list[BaseCallback], dict[int, list[BaseCallback]]]:
+        """``learn``'s ``callback`` -> (run-level, every lineage's, ``{lineage index: its own}``), all checked."""
+        if not isinstance(callback, Mapping):
+            return (*self._split_callbacks(callback), {})
+        unknown = [name for name in callback if name not in self.names]
+        if unknown:
+            raise CallbackError(
+                f"callback= maps lineage names this run does not have: {unknown}. Its lineages: {self.names}. "
+                "Fix: key the mapping by lineage name (the keys of the models mapping, or ActiveO2O.models)."
+            )
+        own: dict[int, list[BaseCallback]] = {}
+        for name, value in callback.items():
+            selection, sb3 = self._split_callbacks(value)
+            if selection:
+                raise CallbackError(
+                    f"callback=: {type(selection[0]).__name__} under lineage '{name}' is a SelectionCallback, which "
+                    "sees the whole run. Fix: pass it outside the mapping (callback=[..., selection_callback])."
+                )
+            own[self.names.index(name)] = sb3
+        return [], [], own
+
     # ----------------------------------------------------------------------------------- properties
     @property
     def names(self) -> list[str]:
@@ -243,9 +266,10 @@ class ActiveSelectionManager:
     def run(self, budget: int, progress_bar: bool = False, callback: Any = None) -> None:
         """Spend ``budget`` (or resume spending it): the loop of the module docstring.
 
-        :param callback: more callbacks for this call only (one, a list or a ``CallbackList``), as ``callbacks``
+        :param callback: more callbacks for this call only (one, a list or a ``CallbackList``), as ``callbacks``;
+            or a mapping ``{lineage name: callback(s)}`` of SB3 callbacks for those lineages only
         """
-        extra_selection, extra_sb3 = self._split_callbacks(callback)  # refused before anything is spent
+        extra_selection, extra_sb3, own = self._call_callbacks(callback)  # refused before anything is spent
         if self.interrupted:
             raise RunDirError(
                 f"an iteration of this run was interrupted in this process, so its in-memory lineage is half "
@@ -254,8 +278,8 @@ class ActiveSelectionManager:
         n_iterations = self.plan(budget)
         self._run_selection_callbacks = [*self.selection_callbacks, *extra_selection]
         self.lineage_callbacks = [
-            [copy_for_lineage(c, lineage.dirname) for c in (*self.sb3_callbacks, *extra_sb3)]
-            for lineage in self.lineages
+            [copy_for_lineage(c, lineage.dirname) for c in (*self.sb3_callbacks, *extra_sb3, *own.get(i, ()))]
+            for i, lineage in enumerate(self.lineages)
         ]
         for lineage in self.lineages:  # schedules span P + N·train_steps (sb3_active.callbacks.schedule)
             lineage.fine_tune_horizon = n_iterations * self.train_steps
