@@ -344,3 +344,65 @@ def test_evaluations_shorter_than_an_episode_warn_and_are_flagged(tmp_path):
         selector.learn(budget=TRAIN + 30)
     (record,) = selector.history
     assert record["eval_partial"] and record["eval_episodes"] == 0 and record["eval_transitions"] == 30
+
+
+class _StopAfterFirstRecord(SelectionCallback):
+    """Interrupts the run (as a kill would) right after its first committed record."""
+
+    def on_iteration_end(self, manager, record) -> None:
+        raise KeyboardInterrupt
+
+
+def test_evaluate_pretrained_live_equals_replay_and_logs_real_iteration_0_values(bank, tmp_path):
+    """evaluate_pretrained=True: every π⁰ evaluated first (charged), their values in history, TensorBoard and v*;
+    live == replay(evaluate_pretrained=True), also across an interruption right after the first of them."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    n = N - 1
+    budget = K * EVAL + n * (TRAIN + EVAL)
+    kwargs = {"env": pendulum, "rule": "active", "window": 3, "train_steps": TRAIN, "eval_steps": EVAL, "seed": SEED}
+    run_dir = tmp_path / "run"
+    first = ActiveO2O(make_models(), run_dir=run_dir, evaluate_pretrained=True, callbacks=[_StopAfterFirstRecord()],
+                      tensorboard_log=tmp_path / "tb", **kwargs)
+    with pytest.raises(KeyboardInterrupt):
+        first.learn(budget)
+    first.close()
+    selector = ActiveO2O.load(run_dir, tensorboard_log=tmp_path / "tb")
+    selector.learn(budget)
+    outcome = replay("active", bank, n_iterations=n, seed=SEED, evaluate_pretrained=True)
+    history = selector.history
+    assert [h["lineage"] for h in history] == outcome.choices
+    assert [h["iteration"] for h in history[:K]] == [0] * K
+    assert [h["chosen_by"] for h in history[:K]] == ["evaluate_pretrained"] * K
+    assert [h["chosen_by"] for h in history[K : 2 * K]] == ["init"] * K  # the rule starts as without the option
+    for h in history:
+        assert h["value"] == bank.values[h["lineage"], h["iteration"]]
+    assert (selector.best["lineage"], selector.best["iteration"]) == outcome.returned
+    assert selector.ledger.spent == outcome.transitions_spent == budget
+    assert selector.manager.state.pretrained_values == [float(v) for v in bank.values[:, 0]]
+    # without the option the same budget pays for more iterations: the K evaluations are charged
+    assert selector.manager.state.n_iterations == n
+    # TensorBoard: iteration 0 of each lineage is π⁰'s measured value (no v_R placeholder at x = 0)
+    for i, lineage in enumerate(selector.lineages):
+        acc = EventAccumulator(str(tmp_path / "tb" / "selection" / lineage.dirname))
+        acc.Reload()
+        points = acc.Scalars("selection/value")
+        # the interruption came in a callback that runs before the TensorBoard writer: record 0 (lineage 0's
+        # π⁰, committed to the run dir) has no point; every other is logged where it was spent
+        mine = [h for h in history if h["lineage"] == i and h["step"] > 0]
+        assert [p.step for p in points] == [h["transitions_spent"] for h in mine]
+        np.testing.assert_allclose([p.value for p in points], [h["value"] for h in mine], rtol=1e-6)
+    selector.close()
+
+
+def test_evaluate_pretrained_is_refused_for_rules_that_do_not_fine_tune_and_too_small_budgets(tmp_path):
+    from sb3_active.errors import BudgetError, LineageError
+
+    with pytest.raises(LineageError, match="rule 'best' does not fine-tune"):
+        ActiveO2O(make_models(), env=pendulum, rule="best", evaluate_pretrained=True, run_dir=tmp_path / "a")
+    selector = ActiveO2O(make_models(), env=pendulum, rule="fta", train_steps=TRAIN, eval_steps=EVAL,
+                         evaluate_pretrained=True, run_dir=tmp_path / "b")
+    with pytest.raises(BudgetError, match="after the 3 pretrained evaluations is too small"):
+        selector.learn(K * EVAL + (K - 1) * (TRAIN + EVAL))
+    assert selector.ledger is None
+    selector.close()

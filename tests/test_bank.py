@@ -181,3 +181,27 @@ def test_budget_errors_before_any_spending() -> None:
         check_budget(make_rule("fta"), 16, 79_999, 4000, 1000)
     with pytest.raises(ValueError, match="train_steps"):
         check_budget(make_rule("fta"), 16, 79_999, 0, 1000)
+
+
+def test_replay_with_evaluate_pretrained_by_hand() -> None:
+    """Every π⁰ first (column 0, charged eval_steps each), then the rule's N iterations; π⁰ may be returned."""
+    bank = small_bank()
+    out = replay("fta", bank, n_iterations=3, evaluate_pretrained=True)
+    assert out.choices == [0, 1, 2, 0, 1, 2]
+    assert out.state.pretrained_values == [5.0, 1.0, 0.0]
+    # lineage 0's pretrained policy (5.0) beats every fine-tuned one of these 3 iterations: it is returned
+    assert out.returned == (0, 0) and out.value == 5.0
+    assert out.transitions_spent == out.budget == 3 * 100 + 3 * 500
+    assert replay("fta", bank, n_iterations=3).returned == (0, 1)  # without the option π⁰ is never seen
+    with pytest.raises(ValueError, match="rule 'best' does not fine-tune"):
+        replay("best", bank, evaluate_pretrained=True)
+
+
+def test_replay_rules_follow_the_banks_evaluate_pretrained_flag() -> None:
+    from sb3_active.experiments.report import replay_rules
+
+    flagged = small_bank()
+    flagged.metadata["evaluate_pretrained"] = True  # what record_bank writes for such an experiment
+    rows = {row["rule"]: row for row in replay_rules(flagged, ["fta", "best"])}
+    assert rows["fta"]["transitions"] == 3 * 100 + 6 * 500  # K evaluations, then N = 6 iterations
+    assert rows["best"]["transitions"] == 3 * 100  # best evaluates π⁰ itself, once

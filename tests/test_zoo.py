@@ -248,3 +248,19 @@ def test_n_iterations_charges_evaluation_by_episodes_like_the_live_run(tmp_path:
     small = BASE.replace("budget: 2000", "budget: 1000").replace("eval_steps: 200", by_episodes)
     with pytest.raises(ConfigError, match="'exp.budget'.*at least 1200"):
         load_config(write(tmp_path, small, "small.yml"))
+
+
+def test_evaluate_pretrained_key_charges_the_pretrained_evaluations(tmp_path: Path):
+    """evaluate_pretrained: true takes K evaluations off the top of the budget, as the live run plans it."""
+    from sb3_active.selection.strategies import check_budget
+
+    config = load_config(with_changes(tmp_path, "eval_steps: 200", "eval_steps: 200\n  evaluate_pretrained: true"))
+    assert config.evaluate_pretrained and config.to_dict()["evaluate_pretrained"] is True
+    # (2000 - 2 · 200) // 400 = 4, against 2000 // 400 = 5 without the option
+    assert config.n_iterations == 4 == check_budget(make_rule("active"), 2, 2000, 200, 200, evaluate_pretrained=True)
+    assert load_config(with_changes(tmp_path, "eval_steps: 200", "eval_steps: 200")).n_iterations == 5
+    assert "evaluate_pretrained" not in load_config(write(tmp_path, BASE, "plain.yml")).to_dict()
+    with pytest.raises(ConfigError, match="'exp.budget'.*rule 'best' does not fine-tune"):
+        load_config(with_changes(tmp_path, "eval_steps: 200", "eval_steps: 200\n  evaluate_pretrained: true\n  rule: best"))
+    with pytest.raises(ConfigError, match="'exp.evaluate_pretrained'"):
+        load_config(with_changes(tmp_path, "eval_steps: 200", "eval_steps: 200\n  evaluate_pretrained: maybe"))

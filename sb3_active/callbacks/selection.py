@@ -2,8 +2,8 @@
 
 A :class:`SelectionCallback` is told when a run starts, after every iteration (with the
 iteration's history record) and when the run ends. It sees the run through
-:class:`SelectionRun`: the lineage names, the lineages (their folder name and model) and the
-budget ledger, the three things a callback may read. ``ActiveSelectionManager`` is one.
+:class:`SelectionRun`: the lineage names, the lineages (their folder name and model), the
+budget ledger and whether π⁰ is evaluated, the things a callback may read. ``ActiveSelectionManager`` is one.
 """
 
 from __future__ import annotations
@@ -44,6 +44,12 @@ class SelectionRun(Protocol):
 
     @property
     def ledger(self) -> BudgetLedger | None: ...
+
+    @property
+    def evaluates_pretrained(self) -> bool:
+        """Whether the run evaluates the pretrained policies π⁰ (``evaluate_pretrained=True``, or a rule such as
+        ``best`` that does not fine-tune): their values then come as records of iteration 0."""
+        ...
 
 
 class SelectionCallback:

@@ -8,11 +8,12 @@ Layout under ``log_dir`` (x-axis of the ``selection``/``budget`` tags: transitio
 
     lineages/<lineage>/     each model's own SB3 logs (train/*, rollout/*, time/*); x = its num_timesteps
                             (a logger the user set with ``model.set_logger`` is kept instead)
-    selection/<lineage>/    selection/value           iteration 0 at x = 0 (π⁰'s value as the rule holds it:
-                                                      its estimate if the run evaluated π⁰, else v_R, the
-                                                      pseudo-estimate every forecast starts from; the
-                                                      active rule never evaluates π⁰, SPEC §3), then the
-                                                      estimate after each of its iterations
+    selection/<lineage>/    selection/value           iteration 0: with ``evaluate_pretrained=True``, π⁰'s
+                                                      measured value (at the transitions spent once it is
+                                                      known); else at x = 0 the value the rule holds for π⁰:
+                                                      v_R, the pseudo-estimate every forecast starts from
+                                                      (the active rule never evaluates π⁰, SPEC §3); then
+                                                      the estimate after each of its iterations
                             selection/forecast        forecast ṽ at each choice (finite ones only)
                             selection/forecast_scale  its scale s̃ (finite ones only)
                             selection/iteration       the lineage's iteration count after each of its iterations
@@ -151,6 +152,11 @@ class LineageTensorBoardCallback(SelectionCallback):
         pseudo = None if state is None else float(state.pseudo_value)
         if pseudo is not None:
             manager.add_scalar("selection/pseudo_value", pseudo, 0)
+        if getattr(run, "evaluates_pretrained", False):
+            # the run evaluates π⁰ (evaluate_pretrained, or best/random): real values come with those records
+            for writer in self._writers.values():
+                writer.flush()
+            return
         for k, lineage in enumerate(run.lineages):
             known = None if state is None else state.pretrained_values[k]
             value = known if known is not None else pseudo

@@ -50,7 +50,8 @@ __all__ = [
 PRETRAIN_KEYS = ("env_id", "dataset", "env_wrappers", "candidates", "device")
 #: config keys that decide the online stage (a finished stage with other values is refused)
 ONLINE_KEYS = (
-    "budget", "train_steps", "eval_steps", "eval_episodes", "rule", "rule_kwargs", "fixed_reset_seed", "pseudo_value"
+    "budget", "train_steps", "eval_steps", "eval_episodes", "rule", "rule_kwargs", "fixed_reset_seed", "pseudo_value",
+    "evaluate_pretrained",
 )
 
 
@@ -370,7 +371,10 @@ def online_iterations(config: ExperimentConfig, data: Any) -> tuple[int, int]:
     finally:
         eval_env.close()
     rule = config.selection_rule()
-    n = check_budget(rule, len(config.candidates), config.budget, config.train_steps, eval_cost)
+    n = check_budget(
+        rule, len(config.candidates), config.budget, config.train_steps, eval_cost,
+        evaluate_pretrained=config.evaluate_pretrained,
+    )
     return n, eval_cost
 
 
@@ -648,6 +652,7 @@ def _selector_kwargs(config: ExperimentConfig, seed: int, paths: RunPaths, data:
         "tensorboard_log": str(paths.tensorboard / "online"),
         "seed": int(seed),
         "pseudo_value": config.pseudo_value,
+        "evaluate_pretrained": config.evaluate_pretrained,
     }
 
 
@@ -661,11 +666,14 @@ def select(
     """Run (or resume) the online stage with ``ActiveO2O``; returns the selector."""
     from sb3_active.online.active import ActiveO2O
 
-    settings = {k: config.to_dict()[k] for k in ONLINE_KEYS}
+    described = config.to_dict()
+    settings = {k: described[k] for k in ONLINE_KEYS if k in described}  # keys left out when unset stay out
     settings_file = paths.online_settings
     if paths.online_state.is_file():
         before = json.loads(settings_file.read_text()) if settings_file.is_file() else settings
-        changed = [f"{k}: {before.get(k)!r} -> {settings[k]!r}" for k in ONLINE_KEYS if before.get(k) != settings[k]]
+        changed = [
+            f"{k}: {before.get(k)!r} -> {settings.get(k)!r}" for k in ONLINE_KEYS if before.get(k) != settings.get(k)
+        ]
         if changed:
             raise ExperimentError(
                 f"Run directory {paths.root} holds an online stage started with other settings ({'; '.join(changed)}); "
@@ -850,6 +858,8 @@ def record_bank(
             "config_file": config.path,
             "seed": int(seed),
             **({} if config.eval_episodes is None else {"eval_episodes": config.eval_episodes}),
+            # the live run evaluated every π⁰ first: replay it with replay(..., evaluate_pretrained=True)
+            **({"evaluate_pretrained": True} if config.evaluate_pretrained else {}),
         },
     )
     bank.save(str(paths.bank_file))

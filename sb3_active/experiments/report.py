@@ -368,14 +368,20 @@ def write_report(run_dir: str | os.PathLike[str], print_table: bool = True) -> P
 def replay_rules(bank: Any, rules: Sequence[str], seeds: Sequence[int] = (0,), rule_kwargs: dict[str, dict] | None = None) -> list[dict[str, Any]]:
     """Replay every rule on a curve bank for every seed.
 
+    A bank of an experiment whose live run evaluated every π⁰ first (``metadata["evaluate_pretrained"]``)
+    is replayed that way for the rules that fine-tune (``replay(..., evaluate_pretrained=True)``).
+
     :return: one row per rule: mean and std over seeds of the normalized score, regret and value
     """
     from sb3_active.selection.bank import replay
     from sb3_active.selection.strategies import make_rule
 
+    pretrained_first = bool((getattr(bank, "metadata", None) or {}).get("evaluate_pretrained", False))
     rows = []
     for name in rules:
-        outcomes = [replay(make_rule(name, **(rule_kwargs or {}).get(name, {})), bank, seed=int(s)) for s in seeds]
+        params = (rule_kwargs or {}).get(name, {})
+        first = pretrained_first and make_rule(name, **params).fine_tunes
+        outcomes = [replay(make_rule(name, **params), bank, seed=int(s), evaluate_pretrained=first) for s in seeds]
         scores = np.array([o.normalized_score for o in outcomes], dtype=float)
         regrets = np.array([o.regret for o in outcomes], dtype=float)
         values = np.array([o.value for o in outcomes], dtype=float)

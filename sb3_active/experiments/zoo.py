@@ -434,6 +434,7 @@ class ExperimentConfig:
     device: str = "auto"
     eval_time_limit: int | None = None
     env_wrappers: tuple[dict[str, Any], ...] = ()
+    evaluate_pretrained: bool = False
 
     @property
     def eval_cost(self) -> int:
@@ -450,7 +451,8 @@ class ExperimentConfig:
     @property
     def n_iterations(self) -> int:
         """N: online iterations the budget pays for (as the live run plans them)."""
-        return iterations_in_budget(self.budget, self.train_steps, self.eval_cost)
+        upfront = len(self.candidates) * self.eval_cost if self.evaluate_pretrained else 0
+        return iterations_in_budget(max(0, self.budget - upfront), self.train_steps, self.eval_cost)
 
     def selection_rule(self) -> SelectionRule:
         """The selection rule, built by the selection core from ``rule`` and ``rule_kwargs``."""
@@ -478,6 +480,7 @@ class ExperimentConfig:
             "device": self.device,
             # only when set: the fingerprints of existing run dirs stay the same
             **({"env_wrappers": [dict(w) for w in self.env_wrappers]} if self.env_wrappers else {}),
+            **({"evaluate_pretrained": True} if self.evaluate_pretrained else {}),
         }
 
     def fingerprint(self, keys: tuple[str, ...] | None = None) -> str:
@@ -511,6 +514,7 @@ _TOP_KEYS = {
     "device": "torch device for every model",
     "env_wrapper": "rl-zoo env_wrapper: wrappers of the env and of the offline data, for every candidate",
     "frame_stack": "rl-zoo frame_stack: stack this many observations (env and offline data)",
+    "evaluate_pretrained": "evaluate every pretrained policy first, charged to the budget (default false)",
 }
 _DATASET_KEYS = ("id", "download", "collect")
 _COLLECT_KEYS = ("policy", "n_steps", "seed", "deterministic", "action_noise", "train")
@@ -1217,6 +1221,7 @@ def _parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type])
     if pseudo_value is not None:
         pseudo_value = v.number("pseudo_value", pseudo_value)
     device = v.string("device", raw.get("device", "auto"))
+    evaluate_pretrained = v.boolean("evaluate_pretrained", raw.get("evaluate_pretrained", False))
     config = ExperimentConfig(
         name=name,
         path=path,
@@ -1235,12 +1240,16 @@ def _parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type])
         device=device,
         eval_time_limit=None if eval_episodes is None else _registered_time_limit(v, env_id),
         env_wrappers=env_wrappers,
+        evaluate_pretrained=evaluate_pretrained,
     )
     iteration = train_steps + config.eval_cost
     if config.n_iterations < 1:
         raise v.error("budget", f"{budget} transitions do not pay for one iteration of {iteration} (train + eval)")
     try:  # what the rule needs at least, for every rule: refused here, before anything is trained
-        check_budget(selection_rule, len(candidates), budget, train_steps, config.eval_cost)
+        check_budget(
+            selection_rule, len(candidates), budget, train_steps, config.eval_cost,
+            evaluate_pretrained=evaluate_pretrained,
+        )
     except BudgetError as exc:
         raise v.error("budget", str(exc).rstrip(".")) from None
     return config

@@ -144,6 +144,12 @@ class ActiveO2O:
     :param pseudo_value: ``v_R`` (SPEC §2); ``None``: measured on the eval env with a uniformly random policy
     :param pseudo_value_episodes: episodes of that measurement
     :param keep_policies: keep every policy of every lineage on disk (``run_dir/policies``)
+    :param evaluate_pretrained: evaluate every pretrained policy π⁰ first (in index order, ``K`` evaluations
+        charged to the budget, so ``N = (budget − K · eval cost) // (train_steps + eval cost)``): their values
+        are logged (TensorBoard ``selection/value`` at iteration 0, ``history``), count for the best value
+        ``v*`` and may be returned; the forecasts still start from ``v_R`` (SPEC §2). Off by default: the
+        paper's ``active`` never evaluates π⁰. Not for ``best``/``random``, which evaluate π⁰ themselves.
+        Replay a curve bank the same way with ``replay(..., evaluate_pretrained=True)``
     :param journal_every: the in-flight journal is rewritten every this many transitions (resume
         charges at most this many more lost transitions than were taken)
     :param callbacks: ``SelectionCallback`` s (run level) and SB3 ``BaseCallback`` s (copied per lineage,
@@ -174,6 +180,7 @@ class ActiveO2O:
         pseudo_value: float | None = None,
         pseudo_value_episodes: int = 10,
         keep_policies: bool = False,
+        evaluate_pretrained: bool = False,
         journal_every: int = 10,
         callbacks: Sequence[SelectionCallback | BaseCallback] = (),
         rule_kwargs: Mapping[str, Any] | None = None,
@@ -186,6 +193,11 @@ class ActiveO2O:
             raise LineageError(f"train_steps must be an integer >= 1, got {train_steps!r}.")
         train_steps = int(train_steps)
         selection_rule = _build_rule(rule, window, rule_kwargs)
+        if evaluate_pretrained and not selection_rule.fine_tunes:
+            raise LineageError(
+                f"evaluate_pretrained=True: rule {selection_rule.name!r} does not fine-tune; it evaluates the "
+                "pretrained policies itself. Fix: drop evaluate_pretrained, or use a rule that fine-tunes."
+            )
         env_factory, eval_factory = resolve_env_factories(env, eval_env, fixed_reset_seed, items)
         protocol = EvaluationProtocol(eval_steps, eval_episodes, deterministic)
         env_id, env_spec, eval_env_spec = self._check_inputs(
@@ -215,6 +227,8 @@ class ActiveO2O:
             ],
             "offline_fingerprints": _offline_fingerprints(offline),
             "keep_policies": bool(keep_policies),
+            # only when set: the configs of runs made before the option compare equal
+            **({"evaluate_pretrained": True} if evaluate_pretrained else {}),
             "journal_every": int(journal_every),
             "tensorboard_log": None if tensorboard_log is None else os.fspath(tensorboard_log),
             "log_interval": int(log_interval),

@@ -100,6 +100,7 @@ IDENTITY_KEYS = (
     "env_id",
     "env_spec",
     "eval_env_spec",
+    "evaluate_pretrained",
 )
 
 
@@ -235,6 +236,22 @@ class ActiveSelectionManager:
         return [lineage.name for lineage in self.lineages]
 
     @property
+    def evaluate_pretrained(self) -> bool:
+        """Whether the run evaluates every π⁰ first, charged (``ActiveO2O(evaluate_pretrained=True)``)."""
+        return bool(self.config.get("evaluate_pretrained", False))
+
+    @property
+    def evaluates_pretrained(self) -> bool:
+        """Whether the run evaluates π⁰ at all: ``evaluate_pretrained``, or a rule that does not fine-tune."""
+        return self.evaluate_pretrained or not self.rule.fine_tunes
+
+    def _pending_pretrained(self) -> list[int]:
+        """Lineages whose π⁰ the run still has to evaluate (none unless ``evaluate_pretrained``)."""
+        if not self.evaluate_pretrained or self.state is None:
+            return []
+        return [i for i, v in enumerate(self.state.pretrained_values) if v is None]
+
+    @property
     def eval_cost(self) -> int:
         """Most transitions one evaluation can take."""
         return self.lineages[0].protocol.cost_bound(self.lineages[0].eval_env)
@@ -253,7 +270,10 @@ class ActiveSelectionManager:
 
         :raises BudgetError: the budget cannot pay for what the rule needs (``strategies.check_budget``)
         """
-        n_iterations = check_budget(self.rule, len(self.lineages), budget, self.train_steps, self.eval_cost)
+        n_iterations = check_budget(
+            self.rule, len(self.lineages), budget, self.train_steps, self.eval_cost,
+            evaluate_pretrained=self.evaluate_pretrained,
+        )
         if self.ledger is not None and budget != self.ledger.budget:
             raise RunDirError(
                 f"the run in '{self.run_dir}' was started with a budget of {self.ledger.budget} transitions; "
@@ -291,6 +311,10 @@ class ActiveSelectionManager:
         bar = self._progress_bar() if progress_bar else None
         try:
             state, rule, ledger = self.state, self.rule, self.ledger
+            for i in self._pending_pretrained():  # evaluate_pretrained: every π⁰ first, in index order, charged
+                if self.complete or not ledger.can_afford(self.eval_cost):
+                    break
+                self._guarded_iteration(i, {"chosen_by": "evaluate_pretrained"}, self.eval_cost, 0.0, False)
             while not self.complete and state.iterations_spent < state.n_iterations:
                 t0 = time.perf_counter()
                 i = rule.select(state)
@@ -301,15 +325,7 @@ class ActiveSelectionManager:
                     break
                 info = to_jsonable(rule.last_info, finite=True)
                 t_select = time.perf_counter() - t0
-                try:
-                    self._iteration(int(i), info, cost, t_select)
-                except BaseException:
-                    # the in-memory lineage may be half fine-tuned: only a reload from disk is safe now;
-                    # inflight.json stays (with the exact count) unless the iteration was committed
-                    self.interrupted = True
-                    if self._journal is not None:
-                        self._journal_close(keep_file=True)
-                    raise
+                self._guarded_iteration(int(i), info, cost, t_select, rule.fine_tunes)
             self.complete = True
             t0 = time.perf_counter()
             self._commit()
@@ -322,11 +338,23 @@ class ActiveSelectionManager:
             for selection_callback in self._run_selection_callbacks:
                 selection_callback.on_run_end(self)
 
-    def _iteration(self, i: int, info: dict[str, Any], cost: int, t_select: float) -> None:
-        state, ledger, rule = self.state, self.ledger, self.rule
+    def _guarded_iteration(self, i: int, info: dict[str, Any], cost: int, t_select: float, fine_tunes: bool) -> None:
+        """:meth:`_iteration`, marking the run interrupted if it raises (or is killed by a signal)."""
+        try:
+            self._iteration(i, info, cost, t_select, fine_tunes)
+        except BaseException:
+            # the in-memory lineage may be half fine-tuned: only a reload from disk is safe now;
+            # inflight.json stays (with the exact count) unless the iteration was committed
+            self.interrupted = True
+            if self._journal is not None:
+                self._journal_close(keep_file=True)
+            raise
+
+    def _iteration(self, i: int, info: dict[str, Any], cost: int, t_select: float, fine_tunes: bool) -> None:
+        """One iteration on lineage ``i``: fine-tune it once (``fine_tunes``) or not (π⁰), evaluate, commit."""
+        state, ledger = self.state, self.ledger
         assert state is not None and ledger is not None
         lineage = self.lineages[i]
-        fine_tunes = rule.fine_tunes
         iteration = lineage.iteration + 1 if fine_tunes else 0
         spent_before = ledger.spent
         self._journal_open(i, iteration, cost)
@@ -452,9 +480,10 @@ class ActiveSelectionManager:
                 }
                 if charge_lost:
                     self.ledger.charge(entry["lineage"], "lost", lost)
-                    if self.rule.fine_tunes:
+                    if self.rule.fine_tunes:  # what is left after the π⁰ evaluations still to come
+                        left = self.ledger.remaining - len(self._pending_pretrained()) * self.eval_cost
                         affordable = self.state.iterations_spent + iterations_in_budget(
-                            self.ledger.remaining, self.train_steps, self.eval_cost
+                            max(0, left), self.train_steps, self.eval_cost
                         )
                         self.state.n_iterations = min(self.state.n_iterations, affordable)
                 self.interruptions.append(entry)

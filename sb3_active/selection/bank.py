@@ -315,6 +315,7 @@ def replay(
     bank: CurveBank,
     n_iterations: int | None = None,
     seed: int = 0,
+    evaluate_pretrained: bool = False,
 ) -> Outcome:
     """Replay a selection rule on a curve bank, exactly as a live run would choose.
 
@@ -323,6 +324,9 @@ def replay(
     :param n_iterations: budget in iterations, ``N ≤ bank.n_iterations`` (default: the bank's N);
         the horizon ``min(w, N − j)`` and the oracle use this N
     :param seed: seed of the rule's RNG (``fts``, ``random``)
+    :param evaluate_pretrained: as a live run with ``evaluate_pretrained=True``: every π⁰ⁱ (the bank's column
+        0) is evaluated first, in index order, charged ``eval_steps`` each, before the rule's N iterations
+        (``choices`` starts with those K evaluations; the budget is ``K · eval_steps + N · iteration_steps``)
     :return: the :class:`Outcome`
     """
     rule = make_rule(rule)
@@ -334,12 +338,17 @@ def replay(
         )
     n = int(n)
     k = bank.n_lineages
-    budget = n * bank.iteration_steps
-    check_budget(rule, k, budget, bank.train_steps, bank.eval_steps)
+    budget = n * bank.iteration_steps + (k * bank.eval_steps if evaluate_pretrained else 0)
+    check_budget(rule, k, budget, bank.train_steps, bank.eval_steps, evaluate_pretrained=evaluate_pretrained)
 
     state = SelectionState(k, n, bank.pseudo_value, seed=seed)
     choices: list[int] = []
     spent = 0
+    if evaluate_pretrained:
+        for i in range(k):
+            state.record(i, float(bank.values[i, 0]), fine_tuned=False)
+            choices.append(i)
+            spent += bank.eval_steps
     while state.iterations_spent < state.n_iterations and (i := rule.select(state)) is not None:
         if rule.fine_tunes:
             j = len(state.values[i]) + 1

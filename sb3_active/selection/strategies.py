@@ -849,7 +849,14 @@ def iterations_in_budget(budget: int, train_steps: int, eval_steps: int) -> int:
     return int(budget) // (int(train_steps) + int(eval_steps))
 
 
-def check_budget(rule: SelectionRule, n_lineages: int, budget: int, train_steps: int, eval_steps: int) -> int:
+def check_budget(
+    rule: SelectionRule,
+    n_lineages: int,
+    budget: int,
+    train_steps: int,
+    eval_steps: int,
+    evaluate_pretrained: bool = False,
+) -> int:
     """Check, before any budget is spent, that ``budget`` is enough for ``rule`` on ``n_lineages``.
 
     :param rule: the selection rule
@@ -857,7 +864,11 @@ def check_budget(rule: SelectionRule, n_lineages: int, budget: int, train_steps:
     :param budget: online budget in environment transitions
     :param train_steps: fine-tuning transitions per iteration
     :param eval_steps: evaluation transitions per iteration (and per pretrained evaluation of ``best``)
-    :return: ``N = budget // (train_steps + eval_steps)``, the number of iterations the budget pays for
+    :param evaluate_pretrained: every pretrained policy π⁰ⁱ is evaluated first, charged (``K · eval_steps``
+        off the top; their estimates count for ``v*`` and may be returned, the forecasts still start from
+        ``v_R``, SPEC §2); only for rules that fine-tune (``best``/``random`` evaluate π⁰ themselves)
+    :return: ``N = (budget − [K · eval_steps]) // (train_steps + eval_steps)``, the fine-tuning iterations the
+        budget pays for
     :raises BudgetError: (a ``ValueError``) the budget cannot pay for what the rule needs at least
         (``rule.min_transitions``: one iteration per candidate for ``active``/``ucb``/``fta``/...,
         one iteration for ``fts``, K evaluations for ``best``), or a count is not an integer
@@ -869,6 +880,19 @@ def check_budget(rule: SelectionRule, n_lineages: int, budget: int, train_steps:
     ):
         if isinstance(x, bool) or int(x) != x or x < low:
             raise BudgetError(f"{label} must be an integer >= {low}, got {x!r}.")
+    if evaluate_pretrained:
+        if not rule.fine_tunes:
+            raise BudgetError(
+                f"evaluate_pretrained: rule {rule.name!r} does not fine-tune; it evaluates the pretrained policies "
+                "itself. Fix: drop evaluate_pretrained, or use a rule that fine-tunes."
+            )
+        upfront = int(n_lineages) * int(eval_steps)
+        if upfront > budget:
+            raise BudgetError(
+                f"evaluate_pretrained: evaluating the {n_lineages} pretrained policies costs {upfront} transitions, "
+                f"more than the budget of {budget}; raise the budget or drop evaluate_pretrained."
+            )
+        budget = int(budget) - upfront
     n_iterations = iterations_in_budget(budget, train_steps, eval_steps)
     needed = rule.min_transitions(n_lineages, int(train_steps), int(eval_steps))
     if needed > budget:
@@ -878,9 +902,10 @@ def check_budget(rule: SelectionRule, n_lineages: int, budget: int, train_steps:
             )
         else:
             why = f"{n_lineages} evaluations of {eval_steps} transitions"
+        after = f" after the {n_lineages} pretrained evaluations" if evaluate_pretrained else ""
         raise BudgetError(
-            f"a budget of {budget} transitions is too small for rule {rule.name!r} with {n_lineages} candidates: "
-            f"it needs at least {needed} ({why}); raise the budget or use fewer candidates."
+            f"a budget of {budget} transitions{after} is too small for rule {rule.name!r} with {n_lineages} "
+            f"candidates: it needs at least {needed} ({why}); raise the budget or use fewer candidates."
         )
     return n_iterations
 
