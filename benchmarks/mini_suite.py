@@ -221,6 +221,20 @@ def compute_file(work: Path, name: str, seed: int) -> Path:
     return work / "logs" / f"{name}_bank_seed{seed}.compute.json"
 
 
+def job_seconds(work: Path, name: str, seed: int) -> dict[str, float] | None:
+    """Sum of every job's own wall time in the run dir, resumed runs included: each pretrained candidate's
+    ``candidate.json`` and each recorded lineage's ``lineage_*.json`` keep theirs (a job redone after an
+    interruption counts once, as finished; the part lost to the interruption is not counted)."""
+    root = work / "runs" / name / f"seed_{seed}"
+    pretraining = [json.loads(p.read_text()).get("summary", {}).get("seconds", 0.0)
+                   for p in sorted((root / "candidates").glob("*/candidate.json"))]
+    recording = [json.loads(p.read_text()).get("seconds", 0.0) for p in sorted((root / "bank").glob("lineage_*.json"))]
+    if not pretraining and not recording:
+        return None
+    return {"pretraining": float(sum(pretraining)), "recording": float(sum(recording)),
+            "pretraining_jobs": len(pretraining), "recording_jobs": len(recording)}
+
+
 def timed_cli(argv: list[str], log: Path, record: Path) -> None:
     """``run_cli``, adding its wall time and the CPU time of its process tree to ``record`` (summed over
     resumed runs; a run cut by a kill is not counted)."""
@@ -493,6 +507,7 @@ def analyse(specs: list[DatasetSpec], args: argparse.Namespace, work: Path, resu
                 "metadata": bank.metadata,
                 "compute": json.loads(compute.read_text()) if (compute := compute_file(work, name, seed)).is_file()
                 else None,
+                "job_seconds": job_seconds(work, name, seed),
                 "live": None if args.no_live else live_check(name, seed, work, bank, active),
             })
             plot_bank(bank, active, fta, results / f"{args.tag}_curves_{name}_seed{seed}.png", name, seed)
@@ -646,7 +661,10 @@ def markdown(summary: dict[str, Any], command: str, meta: dict[str, Any]) -> str
                 f"transitions (budget {b['n_iterations'] * (b['train_steps'] + b['eval_steps']):,}); "
                 f"v_R = {b['pseudo_value']:.1f}, dataset return {b['dataset_return'] or float('nan'):.1f}, "
                 f"oracle {b['oracle']:.1f}, best pretrained {b['pretrained_best']:.1f}"
-                + (f"; pretraining + recording took {b['compute']['wall_seconds'] / 60:.1f} min wall, "
+                + (f"; job time (each job's wall time, summed; 2 jobs at a time on 2 shared cores): pretraining "
+                   f"{b['job_seconds']['pretraining'] / 3600:.2f} h, recording {b['job_seconds']['recording'] / 3600:.2f} h"
+                   if b.get("job_seconds") else "")
+                + (f"; the last `sb3-active bank` call took {b['compute']['wall_seconds'] / 60:.1f} min wall, "
                    f"{b['compute']['cpu_seconds'] / 3600:.2f} CPU-hours" if b.get("compute") else "") + "."
             )
     out += ["", summary.get("protocol_note", ""), ""]

@@ -83,9 +83,17 @@ def code_version() -> str:
 CODE_VERSION = code_version()
 
 
-def run_file(dataset_id: str, algo: str, library: str = "ours") -> Path:
+def run_file(dataset_id: str, algo: str, library: str = "ours", net_arch: list[int] | None = None) -> Path:
     suffix = "" if library == "ours" else f"__{library}"
-    return RUNS / f"{dataset_id.replace('/', '__')}__{algo}{suffix}.json"
+    net = "" if not net_arch else "__net" + "x".join(map(str, net_arch))
+    return RUNS / f"{dataset_id.replace('/', '__')}__{algo}{net}{suffix}.json"
+
+
+def parse_net_arch(text: str | None) -> list[int] | None:
+    """``"64,64"`` -> ``[64, 64]``; ``None``/empty: each library's default (2 x 256 for both)."""
+    if not text:
+        return None
+    return [int(x) for x in text.split(",") if x.strip()]
 
 
 class TorchScriptPolicy:
@@ -145,6 +153,7 @@ def run_reference(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[
             str(args.steps),
             str(work / f"quality_{slug}_{algo}_d3rlpy"),
             ",".join(map(str, checkpoints)),
+            args.net_arch or "",
         ],
         capture_output=True,
         text=True,
@@ -173,6 +182,7 @@ def run_reference(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[
         "steps": args.steps,
         "episodes": args.episodes,
         "seed": args.seed,
+        "net_arch": parse_net_arch(args.net_arch),
         "mean_return": final["mean_return"],
         "std_return": float(np.std(final["returns"])),
         "returns": final["returns"],
@@ -201,7 +211,9 @@ def run_one(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[str, A
     torch.manual_seed(args.seed)
     data = load_dataset(dataset_id)
     env = data.make_env(eval=True)
-    model = ALGORITHMS[algo]("MlpPolicy", env, seed=args.seed, verbose=0, device="cpu")
+    net_arch = parse_net_arch(args.net_arch)
+    extra = {} if net_arch is None else {"policy_kwargs": {"net_arch": net_arch}}
+    model = ALGORITHMS[algo]("MlpPolicy", env, seed=args.seed, verbose=0, device="cpu", **extra)
     curve = []
     done_steps = 0
     t0 = time.perf_counter()
@@ -226,6 +238,7 @@ def run_one(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[str, A
         "steps": args.steps,
         "episodes": args.episodes,
         "seed": args.seed,
+        "net_arch": parse_net_arch(args.net_arch),
         "mean_return": final["mean_return"],
         "std_return": float(np.std(final["returns"])),
         "returns": final["returns"],
@@ -267,15 +280,16 @@ def build_table(runs: list[dict[str, Any]]) -> str:
     lines += ["Command(s): " + "; ".join(f"`{c}`" for c in commands), ""]
     lines += [
         (
-            "| dataset | algorithm | steps | return (mean ± std, episodes) | dataset return | random return "
+            "| dataset | algorithm | nets | steps | return (mean ± std, episodes) | dataset return | random return "
             "| normalized | curve (steps: return) | pretrain steps/s |"
         ),
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def order(r: dict[str, Any]) -> tuple:
         ours = r.get("library", "sb3_active") == "sb3_active"
-        return (r["dataset_id"], ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 99, not ours)
+        nets = tuple(r.get("net_arch") or (256, 256))
+        return (r["dataset_id"], ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 99, nets, not ours)
 
     for r in sorted(runs, key=order):
         label = LABELS.get(r["algo"], r["algo"])
@@ -284,8 +298,9 @@ def build_table(runs: list[dict[str, Any]]) -> str:
         curve = ", ".join(f"{c['steps']:,}: {c['mean_return']:.0f}" for c in r["curve"])
         norm = r.get("normalized_vs_dataset")
         sps = r.get("steps_per_second")
+        nets = "x".join(map(str, r.get("net_arch") or (256, 256)))
         lines.append(
-            f"| {r['dataset_id']} | {label} | {r['steps']:,} "
+            f"| {r['dataset_id']} | {label} | {nets} | {r['steps']:,} "
             f"| {r['mean_return']:.1f} ± {r['std_return']:.1f} ({r['episodes']}) | {r['dataset_mean_return']:.1f} "
             f"| {r['random_return']:.1f} | {'n/a' if norm is None else f'{norm:.0f}'} | {curve} "
             f"| {'n/a' if sps is None else f'{sps:.1f}'} |"
@@ -319,6 +334,12 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="also train d3rlpy 2.8.1's version (its venv) and evaluate it here",
     )
+    parser.add_argument(
+        "--net-arch",
+        default=None,
+        help="hidden layers of every network, e.g. 64,64 (both libraries; default: their own, 256,256); "
+        "runs are kept apart per net size",
+    )
     parser.add_argument("--table-only", action="store_true")
     parser.add_argument("--notes", default="", help="text for the Notes section of the table")
     args = parser.parse_args(argv)
@@ -332,7 +353,7 @@ def main(argv: list[str] | None = None) -> None:
         for dataset_id, algo, library in [
             (d, a, lib) for d in args.datasets for a in algos for lib in libraries
         ]:
-            path = run_file(dataset_id, algo, library)
+            path = run_file(dataset_id, algo, library, parse_net_arch(args.net_arch))
             if path.exists() and not args.force:
                 old = json.loads(path.read_text())
                 if (old["steps"], old["episodes"], old["seed"]) == (args.steps, args.episodes, args.seed):
