@@ -382,6 +382,9 @@ def test_evaluate_pretrained_live_equals_replay_and_logs_real_iteration_0_values
     assert selector.manager.state.pretrained_values == [float(v) for v in bank.values[:, 0]]
     # without the option the same budget pays for more iterations: the K evaluations are charged
     assert selector.manager.state.n_iterations == n
+    from sb3_active.selection.strategies import check_budget, make_rule
+
+    assert check_budget(make_rule("active"), K, budget, TRAIN, EVAL) == n + 1
     # TensorBoard: iteration 0 of each lineage is π⁰'s measured value (no v_R placeholder at x = 0)
     for i, lineage in enumerate(selector.lineages):
         acc = EventAccumulator(str(tmp_path / "tb" / "selection" / lineage.dirname))
@@ -406,3 +409,64 @@ def test_evaluate_pretrained_is_refused_for_rules_that_do_not_fine_tune_and_too_
         selector.learn(K * EVAL + (K - 1) * (TRAIN + EVAL))
     assert selector.ledger is None
     selector.close()
+
+
+class _CrashOnStep(gym.Wrapper):
+    """Raises KeyboardInterrupt (as a kill would) on the ``crash_at``-th step over every instance, then never."""
+
+    steps = 0
+    crash_at: int | None = None
+
+    def step(self, action):
+        cls = type(self)
+        cls.steps += 1
+        if cls.crash_at is not None and cls.steps == cls.crash_at:
+            cls.crash_at = None
+            raise KeyboardInterrupt
+        return self.env.step(action)
+
+
+def crashing_eval_env() -> gym.Env:
+    from sb3_active.data.envs import FixedResetSeed
+
+    return _CrashOnStep(FixedResetSeed(pendulum(), 0))
+
+
+def plain_eval_env() -> gym.Env:
+    from sb3_active.data.envs import FixedResetSeed
+
+    return FixedResetSeed(pendulum(), 0)
+
+
+@pytest.mark.parametrize("charge_lost", [True, False])
+def test_evaluate_pretrained_survives_a_crash_in_the_middle_of_a_pretrained_evaluation(bank, tmp_path, charge_lost):
+    """Killed 10 steps into lineage 1's π⁰ evaluation: on resume π⁰ of lineage 1 is evaluated again; the lost
+    transitions are charged once (one fine-tuning iteration fewer) or, with charge_lost=False, the run is the
+    uninterrupted one, equal to the replay."""
+    n = N - 1
+    budget = K * EVAL + n * (TRAIN + EVAL)
+    kwargs = {"rule": "active", "window": 3, "train_steps": TRAIN, "eval_steps": EVAL, "seed": SEED,
+              "pseudo_value": bank.pseudo_value}
+    _CrashOnStep.steps, _CrashOnStep.crash_at = 0, EVAL + 10
+    first = ActiveO2O(make_models(), env=pendulum, eval_env=crashing_eval_env, run_dir=tmp_path / "run",
+                      evaluate_pretrained=True, **kwargs)
+    with pytest.raises(KeyboardInterrupt):
+        first.learn(budget)
+    first.close()
+    assert (tmp_path / "run" / "inflight.json").exists()
+    again = ActiveO2O.load(tmp_path / "run", env=pendulum, eval_env=plain_eval_env, charge_lost=charge_lost)
+    again.learn(budget)
+    history, ledger, state = again.history, again.ledger, again.manager.state
+    assert [(h["lineage"], h["iteration"]) for h in history[:K]] == [(i, 0) for i in range(K)]
+    assert state.pretrained_values == [float(v) for v in bank.values[:, 0]]
+    for h in history:
+        assert h["value"] == bank.values[h["lineage"], h["iteration"]]
+    assert ledger.spent <= budget
+    if charge_lost:
+        assert ledger.total("lost") == 9  # the 9 steps taken before the 10th raised (an exact journal)
+        assert state.n_iterations == n - 1 and state.iterations_spent == n - 1
+    else:
+        outcome = replay("active", bank, n_iterations=n, seed=SEED, evaluate_pretrained=True)
+        assert [h["lineage"] for h in history] == outcome.choices
+        assert ledger.spent == outcome.transitions_spent == budget
+    again.close()

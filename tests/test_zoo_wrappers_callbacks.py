@@ -220,8 +220,14 @@ def test_zoo_callbacks_run_per_lineage_of_their_candidate_only(wrapped_run):
 
 
 def test_a_curve_bank_of_the_wrapped_experiment_replays_the_live_run(wrapped_run):
-    config, paths, data, history, _, _, _ = wrapped_run
+    config, paths, data, history, _, dirnames, checkpoints = wrapped_run
+    live_files = sorted(p.stat().st_mtime_ns for p in checkpoints.rglob("*.zip"))
     bank = CurveBank.load(str(record_bank(config, 0, paths, data, workers=0, progress_bar=False)))
+    td3bc = next(c.name for c in config.candidates if c.algo == "td3bc")
+    # the bank ran the candidate's callbacks too, into <save_path>/bank/<lineage>, leaving the live run's files
+    banked = sorted((checkpoints / "bank" / dirnames[td3bc]).glob("ck_*_steps.zip"))
+    assert len(banked) == bank.n_iterations * config.train_steps // 50, banked
+    assert sorted(p.stat().st_mtime_ns for p in checkpoints.rglob("*.zip") if "bank" not in p.parts) == live_files
     names = list(bank.names)
     checked = 0
     for record in history:
@@ -231,3 +237,14 @@ def test_a_curve_bank_of_the_wrapped_experiment_replays_the_live_run(wrapped_run
         assert value == pytest.approx(record["value"], rel=0, abs=0), record
         checked += 1
     assert checked >= 3
+
+
+def test_turning_wrappers_on_in_a_pretrained_run_dir_is_refused_naming_the_key(wrapped_run):
+    config, paths, _, _, _, _, _ = wrapped_run
+    from sb3_active.experiments.experiment import prepare_run_dir
+
+    folder = Path(config.path).parent
+    (folder / "plain").mkdir(exist_ok=True)
+    plain = load_config(experiment(folder / "plain"))  # the same experiment and dataset, without the wrappers
+    with pytest.raises(ExperimentError, match=r"key\(s\) env_wrappers differ"):
+        prepare_run_dir(plain, paths, 0, ensure_dataset(plain, progress_bar=False))

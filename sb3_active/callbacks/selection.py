@@ -47,8 +47,8 @@ class SelectionRun(Protocol):
 
     @property
     def evaluates_pretrained(self) -> bool:
-        """Whether the run evaluates the pretrained policies π⁰ (``evaluate_pretrained=True``, or a rule such as
-        ``best`` that does not fine-tune): their values then come as records of iteration 0."""
+        """Whether the run evaluates every pretrained policy π⁰ first (``evaluate_pretrained=True``): their values
+        then come as records of iteration 0."""
         ...
 
 

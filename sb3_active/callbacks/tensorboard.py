@@ -153,7 +153,7 @@ class LineageTensorBoardCallback(SelectionCallback):
         if pseudo is not None:
             manager.add_scalar("selection/pseudo_value", pseudo, 0)
         if getattr(run, "evaluates_pretrained", False):
-            # the run evaluates π⁰ (evaluate_pretrained, or best/random): real values come with those records
+            # the run evaluates every π⁰ first (evaluate_pretrained): real values come with those records
             for writer in self._writers.values():
                 writer.flush()
             return

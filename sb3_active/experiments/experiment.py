@@ -73,6 +73,13 @@ def lock_seed_dir(paths: RunPaths, what: str = "sb3-active") -> Any:
     return lock_run_dir(paths.root, what)
 
 
+def _pretrain_view(spec: Any) -> Any:
+    """What of a candidate's spec decides its pretraining: all but its zoo ``callbacks`` (they run online only)."""
+    if not isinstance(spec, dict):
+        return spec
+    return {k: v for k, v in spec.items() if k != "callbacks"}
+
+
 def _started_candidates(config: ExperimentConfig, paths: RunPaths) -> list[str]:
     """Candidates of ``config`` with files in the run dir (pretrained, or pretraining when a run stopped)."""
     started = []
@@ -117,10 +124,13 @@ def prepare_run_dir(config: ExperimentConfig, paths: RunPaths, seed: int, data: 
             old = {}
         if old.get("pretrain_fingerprint") != record["pretrain_fingerprint"]:
             before, now = old.get("config") or {}, record["config"]
-            shared = [k for k in ("env_id", "dataset", "device") if before.get(k) != now.get(k)]
+            shared = [k for k in ("env_id", "dataset", "env_wrappers", "device") if before.get(k) != now.get(k)]
             old_specs = {c.get("name"): c for c in before.get("candidates") or [] if isinstance(c, dict)}
             started = _started_candidates(config, paths)
-            changed = [c.name for c in config.candidates if c.name in started and old_specs.get(c.name) != c.to_dict()]
+            changed = [
+                c.name for c in config.candidates
+                if c.name in started and _pretrain_view(old_specs.get(c.name)) != _pretrain_view(c.to_dict())
+            ]
             online_started = (paths.online / "config.json").exists()
             if (shared and started) or changed or online_started:
                 if shared and started:
@@ -554,7 +564,7 @@ def pretrain_candidates(
         info_path = paths.candidate_file(candidate.name)
         if _pretrained(paths, candidate.name):
             info = json.loads(info_path.read_text())
-            if info.get("spec") != candidate.to_dict():
+            if _pretrain_view(info.get("spec")) != _pretrain_view(candidate.to_dict()):
                 raise ExperimentError(
                     f"{info_path} was pretrained with another spec than candidate '{candidate.name}' of "
                     f"{config.path}. Fix: use another --run-dir or delete {paths.candidate_dir(candidate.name)}."
@@ -693,8 +703,9 @@ def select(
         selector = ActiveO2O(models, **_selector_kwargs(config, seed, paths, data))
     n_iterations, eval_cost = online_iterations(config, data)
     _say(
-        f"Online stage: rule '{config.rule}', budget {config.budget} transitions = {n_iterations} "
-        f"iterations of {config.train_steps} train + {eval_cost} eval"
+        f"Online stage: rule '{config.rule}', budget {config.budget} transitions = "
+        + (f"{len(config.candidates)} pretrained evaluations of {eval_cost} + " if config.evaluate_pretrained else "")
+        + f"{n_iterations} iterations of {config.train_steps} train + {eval_cost} eval"
     )
     # the candidates' zoo callbacks (``callback:``), one fresh set per lineage (save paths moved per lineage)
     zoo_callbacks = {c.name: build_callbacks(c) for c in config.candidates if c.callbacks}
@@ -732,8 +743,10 @@ def record_lineage_job(
     model = cls.load(model_path, env=env, device=config["device"])
     set_offline_data(model, data)
     callback = _progress_callback(progress, n_iterations * config["train_steps"])
-    # the candidate's zoo callbacks, one fresh set for its lineage, save paths under <path>/<lineage>, as live
-    callbacks = [copy_for_lineage(c, safe_dirname(index, candidate.name)) for c in build_callbacks(candidate)]
+    # the candidate's zoo callbacks, one fresh set for its lineage, as live; save paths under
+    # <path>/bank/<lineage>, so a curve bank never overwrites the live run's files (<path>/<lineage>)
+    where = os.path.join("bank", safe_dirname(index, candidate.name))
+    callbacks = [copy_for_lineage(c, where) for c in build_callbacks(candidate)]
     train_env, eval_env = dataset_env_factories(data, config["fixed_reset_seed"])
     start = time.perf_counter()
     result = record_lineage(

@@ -15,6 +15,7 @@ score, mean ± std over replay seeds) and ``bank_curves.png`` (the recorded curv
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -311,14 +312,17 @@ def write_report(run_dir: str | os.PathLike[str], print_table: bool = True) -> P
     }
     spent = int(run.transitions_per_lineage.sum())
     n_iter = "?" if run.n_iterations is None else run.n_iterations
-    switches = sum(1 for a, b in zip(run.history, run.history[1:]) if a.lineage != b.lineage)
+    pretrained = [h for h in run.history if h.chosen_by == "evaluate_pretrained"]  # π⁰ evaluations, not iterations
+    tuned = [h for h in run.history if h.chosen_by != "evaluate_pretrained"]
+    switches = sum(1 for a, b in itertools.pairwise(tuned) if a.lineage != b.lineage)
+    first = f"{len(pretrained)} pretrained evaluations, then " if pretrained else ""
     lines = [
         f"# {run.experiment['experiment']} — seed {run.experiment['seed']}",
         "",
         f"- config: `{run.experiment['config_file']}`; env `{cfg['env_id']}`, dataset `{cfg['dataset']['id']}`",
         f"- {len(run.names)} candidates; rule `{cfg['rule']}` {cfg['rule_kwargs'] or ''}",
         (f"- budget {cfg['budget']} transitions = {n_iter} iterations of {cfg['train_steps']} train + "
-        f"{cfg['eval_steps']} eval; spent {spent} in {len(run.history)} iterations, {switches} switches"),
+        f"{cfg['eval_steps']} eval; spent {spent} in {first}{len(tuned)} iterations, {switches} switches"),
         f"- TensorBoard: `tensorboard --logdir {root / 'tb'}`",
         "",
         _best_line(run),
@@ -506,7 +510,7 @@ def write_experiment_summary(experiment_dir: str | os.PathLike[str], print_table
                 "returned": name,
                 "iteration": run.best.get("iteration", "?"),
                 "value": float(run.best["value"]),
-                "iterations": len(run.history),
+                "iterations": sum(1 for h in run.history if h.chosen_by != "evaluate_pretrained"),
                 "report": f"{run.run_dir.name}/report.md",
             }
         )

@@ -1244,7 +1244,13 @@ def _parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type])
     )
     iteration = train_steps + config.eval_cost
     if config.n_iterations < 1:
-        raise v.error("budget", f"{budget} transitions do not pay for one iteration of {iteration} (train + eval)")
+        upfront = (
+            f" after evaluate_pretrained's {len(candidates)} evaluations of {config.eval_cost} transitions"
+            if evaluate_pretrained else ""
+        )
+        raise v.error(
+            "budget", f"{budget} transitions{upfront} do not pay for one iteration of {iteration} (train + eval)"
+        )
     try:  # what the rule needs at least, for every rule: refused here, before anything is trained
         check_budget(
             selection_rule, len(candidates), budget, train_steps, config.eval_cost,

@@ -147,8 +147,8 @@ class ActiveO2O:
     :param evaluate_pretrained: evaluate every pretrained policy π⁰ first (in index order, ``K`` evaluations
         charged to the budget, so ``N = (budget − K · eval cost) // (train_steps + eval cost)``): their values
         are logged (TensorBoard ``selection/value`` at iteration 0, ``history``), count for the best value
-        ``v*`` and may be returned; the forecasts still start from ``v_R`` (SPEC §2). Off by default: the
-        paper's ``active`` never evaluates π⁰. Not for ``best``/``random``, which evaluate π⁰ themselves.
+        ``v*`` and a π⁰ may be returned by the rules that return the best estimate; the forecasts still start from ``v_R`` (SPEC §2). Off by default: the
+        paper's ``active`` never evaluates π⁰. Not for ``best``/``random``, which do not fine-tune.
         Replay a curve bank the same way with ``replay(..., evaluate_pretrained=True)``
     :param journal_every: the in-flight journal is rewritten every this many transitions (resume
         charges at most this many more lost transitions than were taken)
@@ -195,8 +195,9 @@ class ActiveO2O:
         selection_rule = _build_rule(rule, window, rule_kwargs)
         if evaluate_pretrained and not selection_rule.fine_tunes:
             raise LineageError(
-                f"evaluate_pretrained=True: rule {selection_rule.name!r} does not fine-tune; it evaluates the "
-                "pretrained policies itself. Fix: drop evaluate_pretrained, or use a rule that fine-tunes."
+                f"evaluate_pretrained=True: rule {selection_rule.name!r} does not fine-tune: it returns a "
+                "pretrained policy itself (best evaluates each once, random none). Fix: drop evaluate_pretrained, "
+                "or use a rule that fine-tunes."
             )
         env_factory, eval_factory = resolve_env_factories(env, eval_env, fixed_reset_seed, items)
         protocol = EvaluationProtocol(eval_steps, eval_episodes, deterministic)

@@ -242,8 +242,9 @@ class ActiveSelectionManager:
 
     @property
     def evaluates_pretrained(self) -> bool:
-        """Whether the run evaluates π⁰ at all: ``evaluate_pretrained``, or a rule that does not fine-tune."""
-        return self.evaluate_pretrained or not self.rule.fine_tunes
+        """Whether the run evaluates every π⁰ first (``evaluate_pretrained``): their values come as iteration-0
+        records. (``best`` evaluates π⁰ as its own iterations; ``random`` evaluates nothing.)"""
+        return self.evaluate_pretrained
 
     def _pending_pretrained(self) -> list[int]:
         """Lineages whose π⁰ the run still has to evaluate (none unless ``evaluate_pretrained``)."""

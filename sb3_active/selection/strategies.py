@@ -866,7 +866,7 @@ def check_budget(
     :param eval_steps: evaluation transitions per iteration (and per pretrained evaluation of ``best``)
     :param evaluate_pretrained: every pretrained policy π⁰ⁱ is evaluated first, charged (``K · eval_steps``
         off the top; their estimates count for ``v*`` and may be returned, the forecasts still start from
-        ``v_R``, SPEC §2); only for rules that fine-tune (``best``/``random`` evaluate π⁰ themselves)
+        ``v_R``, SPEC §2); only for rules that fine-tune (``best``/``random`` do not)
     :return: ``N = (budget − [K · eval_steps]) // (train_steps + eval_steps)``, the fine-tuning iterations the
         budget pays for
     :raises BudgetError: (a ``ValueError``) the budget cannot pay for what the rule needs at least
@@ -883,8 +883,9 @@ def check_budget(
     if evaluate_pretrained:
         if not rule.fine_tunes:
             raise BudgetError(
-                f"evaluate_pretrained: rule {rule.name!r} does not fine-tune; it evaluates the pretrained policies "
-                "itself. Fix: drop evaluate_pretrained, or use a rule that fine-tunes."
+                f"evaluate_pretrained: rule {rule.name!r} does not fine-tune: it returns a pretrained "
+                "policy itself (best evaluates each once, random none). Fix: drop evaluate_pretrained, or use a rule "
+                "that fine-tunes."
             )
         upfront = int(n_lineages) * int(eval_steps)
         if upfront > budget:
