@@ -248,3 +248,23 @@ def test_turning_wrappers_on_in_a_pretrained_run_dir_is_refused_naming_the_key(w
     plain = load_config(experiment(folder / "plain"))  # the same experiment and dataset, without the wrappers
     with pytest.raises(ExperimentError, match=r"key\(s\) env_wrappers differ"):
         prepare_run_dir(plain, paths, 0, ensure_dataset(plain, progress_bar=False))
+
+
+def test_changing_a_candidates_callbacks_does_not_redo_pretraining(tmp_path: Path):
+    """Callbacks run online only: a pretrained run dir is reused when only a candidate's callback changes."""
+    from sb3_active.experiments.experiment import prepare_run_dir
+
+    callback = (
+        "callback:\n  - stable_baselines3.common.callbacks.CheckpointCallback:\n"
+        f"      save_freq: 50\n      save_path: {tmp_path / 'ck'}"
+    )
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    with_callback = load_config(experiment(tmp_path / "a", first=callback))
+    without = load_config(experiment(tmp_path / "b"))
+    data = ensure_dataset(with_callback, progress_bar=False)
+    paths = run_paths(with_callback, 0, tmp_path / "runs")
+    prepare_run_dir(with_callback, paths, 0, data)
+    assert not any(s.get("skipped") for s in pretrain_candidates(with_callback, 0, paths, workers=0, progress_bar=False))
+    prepare_run_dir(without, paths, 0, data)  # accepted: the candidates' pretraining is the same
+    assert all(s["skipped"] for s in pretrain_candidates(without, 0, paths, workers=0, progress_bar=False))
