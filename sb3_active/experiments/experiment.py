@@ -14,6 +14,7 @@ import json
 import os
 import sys
 import time
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -332,8 +333,9 @@ def ensure_dataset(
         raise ExperimentError(f"{config.path}: key '{config.name}.env_wrapper': {exc}") from None
 
 
-#: wrapped datasets of this process, by (dataset object, wrappers): a job wraps once, not once per call
-_WRAPPED: dict[tuple[int, str], Any] = {}
+#: wrapped datasets of this process, by dataset object then wrappers: a job wraps once, not once per call;
+#: weak on the dataset, as ``load_dataset``'s own cache, so a dataset no one holds is freed with its wrappings
+_WRAPPED: weakref.WeakKeyDictionary[Any, dict[str, Any]] = weakref.WeakKeyDictionary()
 
 
 def wrapped_data(data: Any, env_wrappers: Any) -> Any:
@@ -347,12 +349,11 @@ def wrapped_data(data: Any, env_wrappers: Any) -> Any:
         return data
     from sb3_active.data import wrap_offline_data
 
-    key = (id(data), json.dumps(list(env_wrappers), sort_keys=True, default=str))
-    cached = _WRAPPED.get(key)
-    if cached is None or cached[0] is not data:
-        cached = (data, wrap_offline_data(data, resolve_env_wrappers(env_wrappers)))
-        _WRAPPED[key] = cached
-    return cached[1]
+    key = json.dumps(list(env_wrappers), sort_keys=True, default=str)
+    wrappings = _WRAPPED.setdefault(data, {})
+    if key not in wrappings:
+        wrappings[key] = wrap_offline_data(data, resolve_env_wrappers(env_wrappers))
+    return wrappings[key]
 
 
 def _load_job_data(dataset_id: str, env_wrappers: Any) -> Any:
