@@ -308,7 +308,9 @@ def _bank(args: argparse.Namespace) -> int:
         paths = run_paths(config, seed, args.run_dir)
         lock = lock_seed_dir(paths, "sb3-active bank")  # one process per seed folder; the kernel drops it on exit
         prepare_run_dir(config, paths, seed, data)
-        pretrain_candidates(config, seed, paths, progress_bar=not args.no_progress, **_parallel_kwargs(args))
+        pretrain_candidates(
+            config, seed, paths, progress_bar=not args.no_progress, data=data, **_parallel_kwargs(args)
+        )
         bank = record_bank(
             config,
             seed,

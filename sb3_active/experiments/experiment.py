@@ -552,9 +552,12 @@ def pretrain_candidates(
     workers: int | None = None,
     address: str | None = None,
     progress_bar: bool = True,
+    data: Any = None,
 ) -> list[dict[str, Any]]:
     """Pretrain every candidate not yet pretrained in ``paths``, in parallel jobs.
 
+    :param data: the experiment's data as :func:`ensure_dataset` returns it (wrapped), to plan the online
+        stage's N with; ``None``: loaded (and wrapped) here when a candidate needs pretraining
     :return: one summary per candidate (config order), ``"skipped": True`` for those already done
     """
     summaries: list[dict[str, Any] | None] = [None] * len(config.candidates)
@@ -573,7 +576,8 @@ def pretrain_candidates(
             summaries[i] = {**info["summary"], "skipped": True}
             continue
         if fine_tune_horizon is None:
-            data = _load_job_data(_dataset_ref(config), config.env_wrappers)
+            if data is None:
+                data = _load_job_data(_dataset_ref(config), config.env_wrappers)
             fine_tune_horizon = online_iterations(config, data)[0] * config.train_steps
         jobs.append(
             Job(
@@ -959,7 +963,7 @@ def _run_seed_stages(
     prepare_run_dir(config, paths, seed, data)
     _say(f"== {config.name}, seed {seed}: {paths.root}")
     if "pretrain" in stages:
-        pretrain_candidates(config, seed, paths, backend, workers, address, progress_bar)
+        pretrain_candidates(config, seed, paths, backend, workers, address, progress_bar, data=data)
     if "select" in stages:
         selector = select(config, seed, paths, data, progress_bar=progress_bar)
         best = selector.best

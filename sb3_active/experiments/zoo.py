@@ -578,21 +578,29 @@ class ConfigWarning(UserWarning):
 FRAME_STACK_CLASS = "sb3_active.data.wrappers.FrameStack1D"
 
 
+def import_path(path: str) -> Any:
+    """``"package.module.Name"`` -> the object, as rl-zoo imports its wrappers and callbacks.
+
+    :raises ImportError: the module cannot be imported; ``AttributeError``: it has no such name
+    """
+    module, _, attr = path.rpartition(".")
+    return getattr(importlib.import_module(module), attr)
+
+
 def _import_object(v: _Validator, key: str, path: Any) -> Any:
-    """``"package.module.Name"`` -> the object, as rl-zoo imports its wrappers and callbacks."""
+    """:func:`import_path`, each failure a ``ConfigError`` naming the key and the fix."""
     path = v.string(key, path)
     module, _, attr = path.rpartition(".")
     if not module or not attr:
         raise v.error(key, f"{path!r} is not an import path", "a dotted path such as 'module.ClassName'")
     try:
-        imported = importlib.import_module(module)
+        return import_path(path)
     except ImportError as exc:
         raise v.error(
             key, f"cannot import module '{module}' for {path!r} ({exc}); install the package that provides it"
         ) from None
-    if not hasattr(imported, attr):
-        raise v.error(key, f"module '{module}' has no attribute '{attr}'")
-    return getattr(imported, attr)
+    except AttributeError:
+        raise v.error(key, f"module '{module}' has no attribute '{attr}'") from None
 
 
 def _zoo_class_list(v: _Validator, key: str, value: Any) -> list[tuple[str, str, dict[str, Any]]]:
@@ -663,11 +671,7 @@ def parse_env_wrappers(v: _Validator, key: str, env_wrapper: Any, frame_stack: A
 def resolve_env_wrappers(entries: Any) -> list[tuple[Any, dict[str, Any]]]:
     """``ExperimentConfig.env_wrappers`` (or its ``to_dict()`` list) -> ``[(wrapper, kwargs), ...]`` for
     ``sb3_active.data.wrap_offline_data``."""
-    out = []
-    for entry in entries or ():
-        module, _, attr = entry["class"].rpartition(".")
-        out.append((getattr(importlib.import_module(module), attr), dict(entry["kwargs"])))
-    return out
+    return [(import_path(entry["class"]), dict(entry["kwargs"])) for entry in entries or ()]
 
 
 def parse_callbacks(v: _Validator, key: str, value: Any) -> tuple[dict[str, Any], ...]:
@@ -699,11 +703,7 @@ def parse_callbacks(v: _Validator, key: str, value: Any) -> tuple[dict[str, Any]
 
 def build_callbacks(spec: CandidateSpec) -> list[Any]:
     """Fresh instances of a candidate's zoo callbacks (``spec.callbacks``), for one lineage."""
-    out = []
-    for entry in spec.callbacks:
-        module, _, attr = entry["class"].rpartition(".")
-        out.append(getattr(importlib.import_module(module), attr)(**entry["kwargs"]))
-    return out
+    return [import_path(entry["class"])(**entry["kwargs"]) for entry in spec.callbacks]
 
 
 #: keys of the zoo's ``normalize`` mapping (``VecNormalize``'s arguments)
