@@ -313,3 +313,63 @@ def test_tensorboard_layout_and_pretrained_values_read_back(tmp_path):
         assert [e.step for e in events[1:]] == [h["transitions_spent"] for h in mine]
         np.testing.assert_allclose([e.value for e in events[1:]], [h["value"] for h in mine], rtol=1e-6)
     run.close()
+
+
+class _DieAfterCommit(SelectionCallback):
+    """Raises in ``on_iteration_end`` of record ``at``: that record is committed, but the TensorBoard writer
+    (called after the user's callbacks) never sees it, as after a kill between commit and write."""
+
+    def __init__(self, at: int) -> None:
+        self.at = at
+        self.seen = 0
+
+    def on_iteration_end(self, run, record) -> None:
+        self.seen += 1
+        if self.seen == self.at:
+            raise KeyboardInterrupt("killed between commit and TensorBoard write")
+
+
+def _values(tb, run):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = {}
+    for lineage in run.lineages:
+        acc = EventAccumulator(str(tb / "selection" / lineage.dirname))
+        acc.Reload()
+        out[lineage.name] = [(e.step, e.value) for e in acc.Scalars("selection/value")]
+    manager = EventAccumulator(str(tb / "manager"))
+    manager.Reload()
+    budget = {tag: [(e.step, e.value) for e in manager.Scalars(tag)] for tag in ("budget/spent", "budget/train")}
+    return out, budget
+
+
+def test_tensorboard_catches_up_a_record_committed_before_a_kill(tmp_path):
+    budget = 5 * (TRAIN + EVAL)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        whole = selector({"a": sac(0), "b": sac(1)}, tmp_path / "whole", tensorboard_log=tmp_path / "tb_whole")
+        whole.learn(budget)
+        whole.close()
+        cut = selector(
+            {"a": sac(0), "b": sac(1)}, tmp_path / "cut", tensorboard_log=tmp_path / "tb_cut",
+            callbacks=[_DieAfterCommit(at=3)],
+        )
+        with pytest.raises(KeyboardInterrupt):
+            cut.learn(budget)
+        assert len(cut.history) == 3  # committed, but its points were never written
+        cut.close()
+        values, _ = _values(tmp_path / "tb_cut", cut)
+        assert sum(len(v) - 1 for v in values.values()) == 2
+        resumed = ActiveO2O.load(tmp_path / "cut" / "run", env=pendulum)
+        resumed.learn(budget)
+        resumed.close()
+    assert [h["value"] for h in resumed.history] == [h["value"] for h in whole.history]
+    # every record has its points exactly once, at the same x and value as in the uninterrupted run
+    assert _values(tmp_path / "tb_cut", resumed) == _values(tmp_path / "tb_whole", whole)
+    # a log dir given only on resume gets the whole history
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        late = ActiveO2O.load(tmp_path / "cut" / "run", env=pendulum, tensorboard_log=tmp_path / "tb_late")
+        late.learn(budget)  # complete already: trains nothing, writes the history
+        late.close()
+    assert _values(tmp_path / "tb_late", late) == _values(tmp_path / "tb_whole", whole)

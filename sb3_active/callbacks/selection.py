@@ -3,7 +3,13 @@
 A :class:`SelectionCallback` is told when a run starts, after every iteration (with the
 iteration's history record) and when the run ends. It sees the run through
 :class:`SelectionRun`: the lineage names, the lineages (their folder name and model), the
-budget ledger and whether π⁰ is evaluated, the things a callback may read. ``ActiveSelectionManager`` is one.
+budget ledger, the history committed so far and whether π⁰ is evaluated, the things a
+callback may read. ``ActiveSelectionManager`` is one.
+
+An iteration is committed to the run dir *before* ``on_iteration_end`` is called, so a process
+killed between the two leaves a committed record that no callback saw. A callback that writes
+one thing per record (as the TensorBoard writer does) catches up in ``on_run_start`` from
+``run.history``.
 """
 
 from __future__ import annotations
@@ -34,7 +40,8 @@ class LineageView(Protocol):
 
 
 class SelectionRun(Protocol):
-    """What a callback may read of the run: ``names``, ``lineages`` (index order) and the ``ledger``."""
+    """What a callback may read of the run: ``names``, ``lineages`` (index order), the ``ledger`` and the
+    ``history`` committed so far."""
 
     @property
     def names(self) -> list[str]: ...
@@ -44,6 +51,11 @@ class SelectionRun(Protocol):
 
     @property
     def ledger(self) -> BudgetLedger | None: ...
+
+    @property
+    def history(self) -> Sequence[dict[str, Any]]:
+        """The history records committed so far, oldest first (on resume: those of earlier processes too)."""
+        ...
 
     @property
     def evaluates_pretrained(self) -> bool:

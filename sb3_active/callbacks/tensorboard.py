@@ -30,21 +30,32 @@ and the best value so far against transitions spent, beside it the chosen and th
 index per iteration, every lineage's forecast, and the budget. Run names are stable
 (``selection/<lineage>``, no timestamps), so TensorBoard, which colours runs by name, keeps a
 lineage's colour from one run dir to the next as far as its palette allows.
+
+Resume. An iteration is committed to the run dir before its scalars are written, so a kill between
+the two leaves a record without points. ``manager/records_written.json`` counts the records written
+(after their events are flushed); on resume the callback writes the records of ``run.history`` past
+that count, with the budget totals each had then (summed from the history), before the run goes on.
+A log dir given for the first time on resume (no events, no count) gets the whole history. A kill
+between a flush and the count's update writes that one record's points twice, at the same x.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import warnings
 from typing import Any
 
 from sb3_active.callbacks.selection import SelectionCallback, SelectionRun
+from sb3_active.storage import atomic_write_json
 
 __all__ = ["LAYOUT_CATEGORY", "LineageTensorBoardCallback", "selection_layout"]
 
 #: title of the custom-scalars category the run writes
 LAYOUT_CATEGORY = "sb3-active: selection"
+#: file (under ``<log_dir>/manager``) counting the history records whose scalars are written
+RECORDS_WRITTEN = "records_written.json"
 
 
 def selection_layout() -> Any:
@@ -122,6 +133,9 @@ class LineageTensorBoardCallback(SelectionCallback):
         ledger = run.ledger
         if ledger is not None and ledger.spent == 0:
             self._write_start(run)
+            self._save_written(0)
+        else:
+            self._catch_up(run)
         if not self.sb3_logs:
             return
         from stable_baselines3.common.logger import configure
@@ -167,7 +181,63 @@ class LineageTensorBoardCallback(SelectionCallback):
         for writer in self._writers.values():
             writer.flush()
 
+    # ------------------------------------------------------------------ records written (resume)
+    def _written_path(self) -> str:
+        return os.path.join(self.log_dir, "manager", RECORDS_WRITTEN)
+
+    def _save_written(self, n_records: int) -> None:
+        os.makedirs(os.path.dirname(self._written_path()), exist_ok=True)
+        atomic_write_json(self._written_path(), {"records": int(n_records)})
+
+    def _records_written(self) -> int | None:
+        """Records whose scalars this log dir holds; None when it holds no count (see the module doc)."""
+        try:
+            with open(self._written_path(), encoding="utf-8") as f:
+                return int(json.load(f)["records"])
+        except FileNotFoundError:
+            return None
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ValueError(
+                f"{self._written_path()} is corrupt ({exc}). Fix: delete it to have the whole history written "
+                "again, or point tensorboard_log at a new folder."
+            ) from exc
+
+    def _catch_up(self, run: SelectionRun) -> None:
+        """Write the committed records that have no points yet (a kill between commit and write)."""
+        history = list(getattr(run, "history", None) or [])
+        written = self._records_written()
+        if written is None:
+            manager_dir = os.path.join(self.log_dir, "manager")
+            has_events = os.path.isdir(manager_dir) and any(
+                name.startswith("events.out.tfevents") for name in os.listdir(manager_dir)
+            )
+            if has_events:  # written by a version that kept no count: leave it as it is
+                self._save_written(len(history))
+                return
+            self._write_start(run)
+            written = 0
+        totals = {"train": 0, "eval": 0}
+        for n, record in enumerate(history):
+            totals["train"] += int(record["train_transitions"])
+            totals["eval"] += int(record["eval_transitions"])
+            if n < written:
+                continue
+            spent = int(record["transitions_spent"])
+            budget = {"spent": spent, **totals, "lost": spent - totals["train"] - totals["eval"]}
+            self._write_record(run, record, budget)
+        if written != len(history):
+            self._save_written(len(history))
+
+    # ------------------------------------------------------------------------------- per record
     def on_iteration_end(self, run: SelectionRun, record: dict[str, Any]) -> None:
+        ledger = run.ledger
+        assert ledger is not None
+        budget = {"spent": ledger.spent, **{kind: ledger.total(kind) for kind in ("train", "eval", "lost")}}
+        self._write_record(run, record, budget)
+        self._save_written(len(run.history))
+
+    def _write_record(self, run: SelectionRun, record: dict[str, Any], budget: dict[str, int]) -> None:
+        """One record's points, flushed; ``budget``: the transitions spent in all and by kind once it ended."""
         dirnames = [lineage.dirname for lineage in run.lineages]
         step_after = int(record["transitions_spent"])
         step_choice = step_after - int(record["train_transitions"]) - int(record["eval_transitions"])
@@ -186,11 +256,9 @@ class LineageTensorBoardCallback(SelectionCallback):
         if _finite(record.get("best_value")):
             totals.add_scalar("selection/best_value", float(record["best_value"]), step_after)
             totals.add_scalar("selection/best_lineage", int(record["best_lineage"]), step_after)
-        ledger = run.ledger
-        assert ledger is not None
-        totals.add_scalar("budget/spent", ledger.spent, step_after)
+        totals.add_scalar("budget/spent", budget["spent"], step_after)
         for kind in ("train", "eval", "lost"):
-            totals.add_scalar(f"budget/{kind}", ledger.total(kind), step_after)
+            totals.add_scalar(f"budget/{kind}", budget[kind], step_after)
         for writer in self._writers.values():
             writer.flush()
 
