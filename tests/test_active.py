@@ -391,8 +391,8 @@ def test_evaluate_pretrained_live_equals_replay_and_logs_real_iteration_0_values
         acc.Reload()
         points = acc.Scalars("selection/value")
         # the interruption came in a callback that runs before the TensorBoard writer: record 0 (lineage 0's
-        # π⁰, committed to the run dir) has no point; every other is logged where it was spent
-        mine = [h for h in history if h["lineage"] == i and h["step"] > 0]
+        # π⁰, committed to the run dir) got its point on resume; every record is logged where it was spent
+        mine = [h for h in history if h["lineage"] == i]
         assert [p.step for p in points] == [h["transitions_spent"] for h in mine]
         np.testing.assert_allclose([p.value for p in points], [h["value"] for h in mine], rtol=1e-6)
     selector.close()

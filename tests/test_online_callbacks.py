@@ -215,9 +215,11 @@ def test_users_logger_is_kept_with_tensorboard_log(tmp_path):
     with pytest.warns(UserWarning, match="tensorboard_log keeps it"):
         run.learn(2 * (TRAIN + EVAL))
     assert model.logger is mine
-    assert "train/actor_loss" in mine.name_to_value  # the model's own training records went to it
+    # the model's own training records went to it, dumped at the end of each iteration
+    assert "train/actor_loss" in (tmp_path / "mine" / "progress.csv").read_text().splitlines()[0].split(",")
     assert not (tmp_path / "tb" / "lineages").exists()
     run.close()
+    mine.close()
 
 
 # ------------------------------------------------------------------------------------------ HER
@@ -373,3 +375,25 @@ def test_tensorboard_catches_up_a_record_committed_before_a_kill(tmp_path):
         late.learn(budget)  # complete already: trains nothing, writes the history
         late.close()
     assert _values(tmp_path / "tb_late", late) == _values(tmp_path / "tb_whole", whole)
+
+
+def test_a_models_own_tensorboard_log_gets_one_run_per_lineage(tmp_path):
+    """SB3 names a model's TB run after its class ("SAC_0"): two SAC lineages would share one run. Each lineage
+    writes its own, continued over its iterations (x: the lineage's num_timesteps), with a point per iteration."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    own = tmp_path / "own"
+    models = {name: sac(i, tensorboard_log=str(own)) for i, name in enumerate(("a", "b"))}
+    run = selector(models, tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run.learn(6 * (TRAIN + EVAL))
+    assert sorted(p.name for p in own.iterdir()) == [f"{lineage.dirname}_0" for lineage in run.lineages]
+    for i, lineage in enumerate(run.lineages):
+        acc = EventAccumulator(str(own / f"{lineage.dirname}_0"))
+        acc.Reload()
+        # fta: three iterations each, all in this one run; iterations shorter than SB3's log_interval episodes
+        # never reach its dump, so each iteration's train/* values are dumped at its end
+        assert lineage.model.num_timesteps == 3 * TRAIN
+        assert [e.step for e in acc.Scalars("train/actor_loss")] == [TRAIN, 2 * TRAIN, 3 * TRAIN]
+    run.close()

@@ -273,9 +273,17 @@ class Lineage:
                 callback=[budget_callback, *extra, *callbacks],
                 log_interval=self.log_interval,
                 reset_num_timesteps=False,
+                # a model's own tensorboard_log: one TB run per lineage (<tensorboard_log>/<dirname>_0), not
+                # every lineage of one class in one run named after the class's default (SB3's "SAC_0")
+                tb_log_name=self.dirname,
                 progress_bar=False,
             )
             self.rng_state = capture_rng(model.action_space)
+        # SB3 dumps its logs only at the end of every log_interval-th episode, which an iteration shorter than
+        # that never reaches: dump what this iteration recorded (train/*), one point per iteration at least
+        logger = getattr(model, "_logger", None)
+        if logger is not None and logger.name_to_value:
+            logger.dump(step=model.num_timesteps)
         taken = model.num_timesteps - start
         if not 0 < taken <= train_steps:
             raise RuntimeError(
