@@ -269,6 +269,49 @@ def result_bank_path(results: Path, tag: str, name: str, seed: int) -> Path:
     return results / f"{tag}_bank_{name}_seed{seed}.json"
 
 
+def facts_path(results: Path, tag: str, name: str, seed: int) -> Path:
+    """``RESULTS/<tag>_facts_<name>_seed<s>.json``: what the analysis needs of a bank besides the bank itself and
+    knows only from the work dir or the dataset (the dataset's return, job times, the live run's history), kept
+    beside the bank so that the tables are re-made from committed files alone on a machine without them."""
+    return results / f"{tag}_facts_{name}_seed{seed}.json"
+
+
+def live_history(work: Path, name: str, seed: int) -> list[dict[str, Any]] | None:
+    """The live ``active`` run's history (what the live == replay check reads), ``None`` while there is none."""
+    state_file = work / "runs" / name / f"seed_{seed}" / "online" / "state.json"
+    if not state_file.is_file():
+        return None
+    keys = ("lineage", "iteration", "value", "transitions_spent", "best_value", "best_lineage", "best_iteration")
+    return [{k: h.get(k) for k in keys} for h in json.loads(state_file.read_text()).get("history") or []]
+
+
+def gather_facts(work: Path, name: str, seed: int, dataset_id: str | None) -> dict[str, Any]:
+    """The facts this machine holds now (``None`` for each it does not)."""
+    return {
+        "dataset_return": dataset_return(dataset_id) if dataset_id else None,
+        "compute": json.loads(c.read_text()) if (c := compute_file(work, name, seed)).is_file() else None,
+        "job_seconds": job_seconds(work, name, seed),
+        "live_history": live_history(work, name, seed),
+    }
+
+
+def update_facts(results: Path, tag: str, name: str, seed: int, work: Path, dataset_id: str | None) -> dict[str, Any]:
+    """Merge the facts found now into the kept file (a fact found now wins; one not found keeps its kept value)
+    and return them. Facts are only added or refreshed, never dropped because a work dir is gone."""
+    path = facts_path(results, tag, name, seed)
+    kept = json.loads(path.read_text()) if path.is_file() else {}
+    now = gather_facts(work, name, seed, dataset_id)
+    merged = dict(kept)
+    for key, value in now.items():
+        if value is not None and value != kept.get(key):
+            merged[key] = value
+            merged.setdefault("found", {})[key] = f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} in {work}"
+    if merged != kept:
+        results.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(merged, indent=1) + "\n")
+    return merged
+
+
 def stage_banks(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, work: Path, results: Path) -> None:
     for seed in args.bank_seeds:
         target = result_bank_path(results, args.tag, spec.name, seed)
@@ -278,23 +321,25 @@ def stage_banks(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, 
                       compute_file(work, spec.name, seed))
         results.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(bank_path(work, spec.name, seed), target)
+        update_facts(results, args.tag, spec.name, seed, work, spec.dataset_id)
         say(f"bank {spec.name} seed {seed}: {target} ({target.stat().st_size / 1024:.0f} KiB)")
 
 
-def stage_live(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, work: Path) -> None:
+def stage_live(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, work: Path, results: Path) -> None:
     for seed in args.bank_seeds:
         if bank_path(work, spec.name, seed).is_file():
             run_cli(["select", str(config_file), "--run-dir", str(work / "runs"), "--seed", str(seed),
                      "--no-progress"], work / "logs" / f"{spec.name}_live_seed{seed}.log")
+            update_facts(results, args.tag, spec.name, seed, work, spec.dataset_id)
 
 
-def live_check(name: str, seed: int, work: Path, bank: Any, active: Any) -> dict[str, Any] | None:
-    """The live ``active`` run of bank seed ``seed`` against ``active``, the replay of ``active`` on its bank
-    (``None`` while there is no live run)."""
-    state_file = work / "runs" / name / f"seed_{seed}" / "online" / "state.json"
-    if not state_file.is_file():
-        return None
-    history = json.loads(state_file.read_text()).get("history") or []
+def live_check(facts: dict[str, Any], name: str, seed: int, bank: Any, active: Any) -> dict[str, Any] | None:
+    """The live ``active`` run of bank seed ``seed`` (its history kept in ``facts``) against ``active``, the replay
+    of ``active`` on its bank, re-checked at every analysis; ``None`` while there is no live run. A facts file from
+    before the history was kept holds only the check's outcome (``live``): that is returned as it was."""
+    history = facts.get("live_history")
+    if history is None:
+        return facts.get("live")
     out = active
     live_choices = [int(h["lineage"]) for h in history]
     live_values = [float(h["value"]) for h in history]
@@ -478,7 +523,8 @@ def analyse(specs: list[DatasetSpec], args: argparse.Namespace, work: Path, resu
                 tables["full16"].setdefault(name, {}).setdefault(rule, []).append(arr[:1])
             active = replay("active", bank, seed=seed)  # the live run's rule seed
             fta = replay("fta", bank)
-            v_d = dataset_return(bank.dataset_id) if bank.dataset_id else None
+            facts = update_facts(results, args.tag, name, seed, work, bank.dataset_id)
+            v_d = facts.get("dataset_return")
             vr = bank.pseudo_value
             pre = {}
             for i in range(bank.n_lineages):
@@ -505,10 +551,10 @@ def analyse(specs: list[DatasetSpec], args: argparse.Namespace, work: Path, resu
                 "budget_per_lineage_active": np.bincount(active.choices, minlength=bank.n_lineages).tolist(),
                 "budget_per_lineage_fta": np.bincount(fta.choices, minlength=bank.n_lineages).tolist(),
                 "metadata": bank.metadata,
-                "compute": json.loads(compute.read_text()) if (compute := compute_file(work, name, seed)).is_file()
-                else None,
-                "job_seconds": job_seconds(work, name, seed),
-                "live": None if args.no_live else live_check(name, seed, work, bank, active),
+                "compute": facts.get("compute"),
+                "job_seconds": facts.get("job_seconds"),
+                "facts_file": facts_path(results, args.tag, name, seed).name,
+                "live": None if args.no_live else live_check(facts, name, seed, bank, active),
             })
             plot_bank(bank, active, fta, results / f"{args.tag}_curves_{name}_seed{seed}.png", name, seed)
         summary["datasets"][name] = ds
@@ -775,7 +821,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if "banks" in args.stages:
             stage_banks(spec, config_file, args, work, results)
         if "live" in args.stages:
-            stage_live(spec, config_file, args, work)
+            stage_live(spec, config_file, args, work, results)
     summary: dict[str, Any] = {}
     if "analysis" in args.stages:
         summary = analyse(specs, args, work, results)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -68,6 +69,20 @@ def test_driver_end_to_end_and_resume(tmp_path, monkeypatch):
     assert bank_file.read_bytes() == before
     assert json.loads((work / "logs" / "tiny_bank_seed0.compute.json").read_text())["runs"] == 1
     assert summary2["full"]["per_dataset"]["tiny"] == summary["full"]["per_dataset"]["tiny"]
+
+    # the work dir and the dataset gone (a machine with the committed results only): the analysis still has the
+    # dataset's return, the job times and the live run, from the facts file kept beside the bank, and re-checks
+    # the live run against the replay
+    facts = json.loads((results / "mini_suite_facts_tiny_seed0.json").read_text())
+    assert len(facts["live_history"]) == 5 and facts["dataset_return"] == ds["dataset_return"] is not None
+    assert facts["job_seconds"]["recording_jobs"] == 4
+    shutil.rmtree(work)
+    shutil.rmtree(tmp_path / "minari")
+    summary3 = driver.main([*argv, "--stages", "analysis"])
+    ds3 = summary3["datasets"]["tiny"]["banks"][0]
+    for key in ("dataset_return", "job_seconds", "compute", "live", "pretrained_normalized_by_dataset"):
+        assert ds3[key] == ds[key], key
+    assert json.loads((results / "mini_suite_facts_tiny_seed0.json").read_text()) == facts  # nothing dropped
 
 
 def test_other_scale_in_same_work_dir_is_refused(tmp_path, monkeypatch):
