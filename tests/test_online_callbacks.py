@@ -375,6 +375,12 @@ def test_tensorboard_catches_up_a_record_committed_before_a_kill(tmp_path):
         late.learn(budget)  # complete already: trains nothing, writes the history
         late.close()
     assert _values(tmp_path / "tb_late", late) == _values(tmp_path / "tb_whole", whole)
+    # a corrupt count is one error naming the file and the fix
+    (tmp_path / "tb_late" / "manager" / "records_written.json").write_text('{"records": "many"}')
+    again = ActiveO2O.load(tmp_path / "cut" / "run", env=pendulum, tensorboard_log=tmp_path / "tb_late")
+    with pytest.raises(ValueError, match=r"records_written\.json.*corrupt.*Fix: delete it"):
+        again.learn(budget)
+    again.close()
 
 
 def test_a_models_own_tensorboard_log_gets_one_run_per_lineage(tmp_path):

@@ -41,14 +41,13 @@ between a flush and the count's update writes that one record's points twice, at
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import warnings
 from typing import Any
 
 from sb3_active.callbacks.selection import SelectionCallback, SelectionRun
-from sb3_active.storage import atomic_write_json
+from sb3_active.storage import atomic_write_json, read_json_file
 
 __all__ = ["LAYOUT_CATEGORY", "LineageTensorBoardCallback", "selection_layout"]
 
@@ -191,16 +190,14 @@ class LineageTensorBoardCallback(SelectionCallback):
 
     def _records_written(self) -> int | None:
         """Records whose scalars this log dir holds; None when it holds no count (see the module doc)."""
-        try:
-            with open(self._written_path(), encoding="utf-8") as f:
-                return int(json.load(f)["records"])
-        except FileNotFoundError:
+        path = self._written_path()
+        if not os.path.exists(path):
             return None
-        except (ValueError, KeyError, TypeError) as exc:
-            raise ValueError(
-                f"{self._written_path()} is corrupt ({exc}). Fix: delete it to have the whole history written "
-                "again, or point tensorboard_log at a new folder."
-            ) from exc
+        fix = "delete it to have the whole history written again, or point tensorboard_log at a new folder."
+        saved = read_json_file(path, "the count of TensorBoard records written", fix, error=ValueError)
+        if not isinstance(saved, dict) or not isinstance(saved.get("records"), int) or saved["records"] < 0:
+            raise ValueError(f"'{path}' (the count of TensorBoard records written) is corrupt: {saved!r}. Fix: {fix}")
+        return saved["records"]
 
     def _catch_up(self, run: SelectionRun) -> None:
         """Write the committed records that have no points yet (a kill between commit and write)."""
