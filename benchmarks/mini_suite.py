@@ -285,13 +285,32 @@ def live_history(work: Path, name: str, seed: int) -> list[dict[str, Any]] | Non
     return [{k: h.get(k) for k in keys} for h in json.loads(state_file.read_text()).get("history") or []]
 
 
+#: packages whose versions can change a bank's numbers (kept with the facts of a bank recorded here)
+PACKAGES = ("stable_baselines3", "torch", "numpy", "gymnasium", "gymnasium_robotics", "mujoco", "minari")
+
+
+def package_versions() -> dict[str, str | None]:
+    from importlib import metadata
+
+    out: dict[str, str | None] = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
 def gather_facts(work: Path, name: str, seed: int, dataset_id: str | None) -> dict[str, Any]:
-    """The facts this machine holds now (``None`` for each it does not)."""
+    """The facts this machine holds now (``None`` for each it does not); ``packages``, the versions installed
+    here, only where this machine holds the bank's run dir (so, most likely, recorded it)."""
+    jobs = job_seconds(work, name, seed)
     return {
         "dataset_return": dataset_return(dataset_id) if dataset_id else None,
         "compute": json.loads(c.read_text()) if (c := compute_file(work, name, seed)).is_file() else None,
-        "job_seconds": job_seconds(work, name, seed),
+        "job_seconds": jobs,
         "live_history": live_history(work, name, seed),
+        "packages": package_versions() if jobs is not None else None,
     }
 
 
@@ -554,6 +573,7 @@ def analyse(specs: list[DatasetSpec], args: argparse.Namespace, work: Path, resu
                 "compute": facts.get("compute"),
                 "job_seconds": facts.get("job_seconds"),
                 "facts_file": facts_path(results, args.tag, name, seed).name,
+                "packages": facts.get("packages"),
                 "live": None if args.no_live else live_check(facts, name, seed, bank, active),
             })
             plot_bank(bank, active, fta, results / f"{args.tag}_curves_{name}_seed{seed}.png", name, seed)
@@ -711,7 +731,9 @@ def markdown(summary: dict[str, Any], command: str, meta: dict[str, Any]) -> str
                    f"{b['job_seconds']['pretraining'] / 3600:.2f} h, recording {b['job_seconds']['recording'] / 3600:.2f} h"
                    if b.get("job_seconds") else "")
                 + (f"; the last `sb3-active bank` call took {b['compute']['wall_seconds'] / 60:.1f} min wall, "
-                   f"{b['compute']['cpu_seconds'] / 3600:.2f} CPU-hours" if b.get("compute") else "") + "."
+                   f"{b['compute']['cpu_seconds'] / 3600:.2f} CPU-hours" if b.get("compute") else "")
+                + ("; packages " + ", ".join(f"{k} {v}" for k, v in b["packages"].items() if v)
+                   if b.get("packages") else "") + "."
             )
     out += ["", summary.get("protocol_note", ""), ""]
     out += table_md(summary["full"], f"## Table 1 analogue: {summary['subset_size']}-candidate subsets "

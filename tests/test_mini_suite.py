@@ -76,11 +76,12 @@ def test_driver_end_to_end_and_resume(tmp_path, monkeypatch):
     facts = json.loads((results / "mini_suite_facts_tiny_seed0.json").read_text())
     assert len(facts["live_history"]) == 5 and facts["dataset_return"] == ds["dataset_return"] is not None
     assert facts["job_seconds"]["recording_jobs"] == 4
+    assert facts["packages"]["stable_baselines3"] and facts["packages"]["torch"]  # what recorded the bank
     shutil.rmtree(work)
     shutil.rmtree(tmp_path / "minari")
     summary3 = driver.main([*argv, "--stages", "analysis"])
     ds3 = summary3["datasets"]["tiny"]["banks"][0]
-    for key in ("dataset_return", "job_seconds", "compute", "live", "pretrained_normalized_by_dataset"):
+    for key in ("dataset_return", "job_seconds", "compute", "live", "pretrained_normalized_by_dataset", "packages"):
         assert ds3[key] == ds[key], key
     assert json.loads((results / "mini_suite_facts_tiny_seed0.json").read_text()) == facts  # nothing dropped
 
