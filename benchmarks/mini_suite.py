@@ -316,11 +316,21 @@ def gather_facts(work: Path, name: str, seed: int, dataset_id: str | None) -> di
 
 def update_facts(results: Path, tag: str, name: str, seed: int, work: Path, dataset_id: str | None) -> dict[str, Any]:
     """Merge the facts found now into the kept file (a fact found now wins; one not found keeps its kept value)
-    and return them. Facts are only added or refreshed, never dropped because a work dir is gone."""
+    and return them. Facts are only added or refreshed, never dropped because a work dir is gone; they are tied
+    to the bank by its SHA-256, and dropped when the bank file is another one (recorded again)."""
+    import hashlib
+
     path = facts_path(results, tag, name, seed)
     kept = json.loads(path.read_text()) if path.is_file() else {}
+    bank_file = result_bank_path(results, tag, name, seed)
+    sha = hashlib.sha256(bank_file.read_bytes()).hexdigest() if bank_file.is_file() else None
+    if kept.get("bank_sha256") not in (None, sha):  # the bank was recorded again: its old facts are not its own
+        say(f"{bank_file.name} changed since {path.name} was written: its kept facts are dropped")
+        kept = {}
     now = gather_facts(work, name, seed, dataset_id)
     merged = dict(kept)
+    if sha is not None:
+        merged["bank_sha256"] = sha
     for key, value in now.items():
         if value is not None and value != kept.get(key):
             merged[key] = value

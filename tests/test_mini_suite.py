@@ -84,6 +84,13 @@ def test_driver_end_to_end_and_resume(tmp_path, monkeypatch):
     for key in ("dataset_return", "job_seconds", "compute", "live", "pretrained_normalized_by_dataset", "packages"):
         assert ds3[key] == ds[key], key
     assert json.loads((results / "mini_suite_facts_tiny_seed0.json").read_text()) == facts  # nothing dropped
+    # facts belong to one bank: a bank file recorded again (here: edited) does not inherit them
+    edited = json.loads(bank_file.read_text())
+    edited["values"][0][1] += 1.0
+    bank_file.write_text(json.dumps(edited))
+    summary4 = driver.main([*argv, "--stages", "analysis"])
+    ds4 = summary4["datasets"]["tiny"]["banks"][0]
+    assert ds4["live"] is None and ds4["job_seconds"] is None and ds4["dataset_return"] is None
 
 
 def test_other_scale_in_same_work_dir_is_refused(tmp_path, monkeypatch):
