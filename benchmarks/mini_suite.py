@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import hashlib
 import json
 import math
 import os
@@ -318,8 +319,6 @@ def update_facts(results: Path, tag: str, name: str, seed: int, work: Path, data
     """Merge the facts found now into the kept file (a fact found now wins; one not found keeps its kept value)
     and return them. Facts are only added or refreshed, never dropped because a work dir is gone; they are tied
     to the bank by its SHA-256, and dropped when the bank file is another one (recorded again)."""
-    import hashlib
-
     path = facts_path(results, tag, name, seed)
     kept = json.loads(path.read_text()) if path.is_file() else {}
     bank_file = result_bank_path(results, tag, name, seed)

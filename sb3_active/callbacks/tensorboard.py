@@ -185,7 +185,6 @@ class LineageTensorBoardCallback(SelectionCallback):
         return os.path.join(self.log_dir, "manager", RECORDS_WRITTEN)
 
     def _save_written(self, n_records: int) -> None:
-        os.makedirs(os.path.dirname(self._written_path()), exist_ok=True)
         atomic_write_json(self._written_path(), {"records": int(n_records)})
 
     def _records_written(self) -> int | None:
@@ -201,7 +200,7 @@ class LineageTensorBoardCallback(SelectionCallback):
 
     def _catch_up(self, run: SelectionRun) -> None:
         """Write the committed records that have no points yet (a kill between commit and write)."""
-        history = list(getattr(run, "history", None) or [])
+        history = run.history
         written = self._records_written()
         if written is None:
             manager_dir = os.path.join(self.log_dir, "manager")

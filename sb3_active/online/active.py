@@ -147,8 +147,9 @@ class ActiveO2O:
     :param evaluate_pretrained: evaluate every pretrained policy π⁰ first (in index order, ``K`` evaluations
         charged to the budget, so ``N = (budget − K · eval cost) // (train_steps + eval cost)``): their values
         are logged (TensorBoard ``selection/value`` at iteration 0, ``history``), count for the best value
-        ``v*`` and a π⁰ may be returned by the rules that return the best estimate; the forecasts still start from ``v_R`` (SPEC §2). Off by default: the
-        paper's ``active`` never evaluates π⁰. Not for ``best``/``random``, which do not fine-tune.
+        ``v*`` and a π⁰ may be returned by the rules that return the best estimate; the forecasts still
+        start from ``v_R`` (SPEC §2). Off by default: the paper's ``active`` never evaluates π⁰. Not for
+        ``best``/``random``, which do not fine-tune.
         Replay a curve bank the same way with ``replay(..., evaluate_pretrained=True)``
     :param journal_every: the in-flight journal is rewritten every this many transitions (resume
         charges at most this many more lost transitions than were taken)
