@@ -59,6 +59,10 @@ SUITE_ENVS = {
     "inverted-double-pendulum": ("InvertedDoublePendulum-v5", "inverted-double-pendulum", 50_000),
     "reacher": ("Reacher-v5", "reacher", 100_000),
     "pointmaze-umaze-dense": ("PointMaze_UMazeDense-v3", "pointmaze-umaze-dense", 100_000),
+    # the rule decision's test datasets (benchmarks/results/rule_decision.md); no checkpoint in
+    # ../shared/behavior: their behaviour policies are trained here (TRAIN_BEHAVIOR_STEPS)
+    "walker2d": ("Walker2d-v5", "walker2d", 100_000),
+    "swimmer": ("Swimmer-v5", "swimmer", 100_000),
 }
 LEVELS = ("simple", "medium", "expert")
 # SAC steps for a self-trained behaviour policy of each level when no --behavior-dir is given

@@ -562,3 +562,62 @@ def test_active_halving_on_flat_warmups_goes_deep() -> None:
     assert state.best[0] > 50.0
     with pytest.raises(ValueError, match="eta"):
         make_rule("active_halving", eta=1)
+
+
+# --------------------------------------------------------------------- active_auto
+
+
+def test_active_auto_hand_worked_commit_branch() -> None:
+    """K = 3 identical flat lineages, N = 6 (N/K = 2 < 6): the initialisation in index order, then the
+    commit branch: nothing can count as an improvement (the pooled noise needs 5 differences), the
+    shortlist is active's two favourites, all tied, so lineages 0 and 1, deepened in alternation."""
+    curves = np.full((3, 7), 5.0)
+    rule = make_rule("active_auto")
+    state = SelectionState(3, 6, pseudo_value=0.0)
+    choices, reasons, branches = [], [], []
+    while (i := rule.select(state)) is not None:
+        choices.append(i)
+        reasons.append(rule.last_info["chosen_by"])
+        branches.append(rule.last_info["branch"])
+        state.record(i, curves[i, len(state.values[i]) + 1])
+    assert choices == [0, 1, 2, 0, 1, 0]
+    assert reasons == ["init"] * 3 + ["commit"] * 3
+    assert set(branches) == {"active_commit"} and state.memo["commit_shortlist"] == [0, 1]
+    assert rule.returned(state) == (0, 1)  # every estimate ties: the first one found
+
+
+@pytest.mark.parametrize("k, n, branch", [(4, 23, "active_commit"), (4, 24, "active"), (8, 50, "active"),
+                                           (16, 50, "active_commit"), (8, 37, "active_commit")])
+def test_active_auto_is_exactly_one_rule_by_the_iterations_per_candidate(k: int, n: int, branch: str) -> None:
+    """N/K ≥ 6: every choice is active's; below: every choice is active_commit's (on curves where the two
+    differ), decided from the problem's own N and K."""
+    curves = warmup_curves(k=k, n=n, warmup=n // 3, seed=k + n)
+    auto_state, auto_choices = run_loop(make_rule("active_auto"), curves, n, seed=3)
+    same_state, same_choices = run_loop(make_rule(branch), curves, n, seed=3)
+    other = "active" if branch == "active_commit" else "active_commit"
+    assert run_loop(make_rule(other), curves, n, seed=3)[1] != same_choices  # the curves tell them apart
+    assert auto_choices == same_choices
+    assert auto_state.to_dict() == same_state.to_dict()
+    assert make_rule("active_auto").returned(auto_state) == make_rule(branch).returned(same_state)
+    assert make_rule("active_auto").commits(k, n) == (branch == "active_commit")
+
+
+def test_active_auto_ties_go_to_the_lowest_index_in_both_branches() -> None:
+    curves = np.tile(np.arange(13, dtype=float), (3, 1))  # identical rising lineages
+    for n in (6, 12):  # with ratio=3: N/K = 2, the commit branch; N/K = 4, the active branch
+        rule = make_rule("active_auto", ratio=3.0)
+        state = SelectionState(3, n, pseudo_value=0.0)
+        for i in range(3):
+            state.record(i, 1.0)
+        assert rule.select(state) == 0
+    _, choices = run_loop(make_rule("active_auto", ratio=1.0), curves, 7)
+    assert choices[:4] == [0, 1, 2, 0]
+
+
+@pytest.mark.parametrize("ratio", [0.0, -1.0, math.inf, math.nan, True])
+def test_active_auto_ratio_must_be_positive_and_finite(ratio: float) -> None:
+    with pytest.raises(ValueError, match="ratio"):
+        make_rule("active_auto", ratio=ratio)
+    assert make_rule("active_auto").get_params() == {
+        "window": 3, "ratio": 6.0, "evidence": 5.0, "shortlist": 2, "share": 1.0,
+    }

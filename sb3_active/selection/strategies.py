@@ -34,6 +34,7 @@ from sb3_active.storage import to_jsonable
 
 __all__ = [
     "RULES",
+    "ActiveAutoRule",
     "ActiveCommitRule",
     "ActiveHalvingRule",
     "ActiveHedgeRule",
@@ -516,6 +517,57 @@ class ActiveHedgeRule(ActiveCommitRule):
         super().__init__(window, evidence, shortlist, share)
 
 
+class ActiveAutoRule(ActiveCommitRule):
+    """active_auto: ``active`` when the budget gives every candidate ``ratio`` iterations or more, else ``active_commit``.
+
+    On the development banks (the four mini-suite banks of seed 0 and the synthetic development split),
+    ``active`` led where the budget paid for about 6 or more iterations per candidate (8 of 16
+    candidates at N = 50: N/K = 6.25), and fell far behind where it paid for fewer (all 16: N/K = 3.1;
+    8 candidates at 75 % of the budget: N/K = 4.6), because its K initialisation iterations and
+    linear forecasts over one to three points leave too little to find late improvers, while
+    ``active_commit`` deepens a shortlist whenever nothing improves. This rule makes that choice from
+    the problem itself, once per run: ``N / K`` with N the iterations the budget pays for (its
+    ``state.n_iterations``) and K the candidates. Both branches share the initialisation (one
+    iteration per candidate, index order) and every tie rule, so a run of either is exactly that
+    rule's run. The threshold ``ratio = 6`` was fixed on the development data only, before the test
+    banks of ``benchmarks/results/rule_decision.md`` were recorded.
+
+    :param window: window ``w`` of the local-linear forecast (≥ 3)
+    :param ratio: iterations per candidate (``N / K``) from which the rule is plain ``active`` (> 0)
+    :param evidence: :class:`ActiveCommitRule`'s improvement threshold (> 0)
+    :param shortlist: :class:`ActiveCommitRule`'s shortlist size (≥ 1)
+    :param share: :class:`ActiveCommitRule`'s committed share, in (0, 1]
+    """
+
+    name = "active_auto"
+
+    def __init__(
+        self,
+        window: int = 3,
+        ratio: float = 6.0,
+        evidence: float = 5.0,
+        shortlist: int = 2,
+        share: float = 1.0,
+    ) -> None:
+        super().__init__(window, evidence, shortlist, share)
+        if isinstance(ratio, bool) or not math.isfinite(float(ratio)) or ratio <= 0:
+            raise ValueError(f"ratio (iterations per candidate) must be a finite number > 0, got {ratio!r}.")
+        self.ratio = float(ratio)
+
+    def commits(self, n_lineages: int, n_iterations: int) -> bool:
+        """Whether a problem of ``n_lineages`` candidates and ``n_iterations`` iterations runs ``active_commit``."""
+        return n_iterations < self.ratio * n_lineages
+
+    def select(self, state: SelectionState) -> int | None:
+        if self.commits(state.n_lineages, state.n_iterations):
+            choice = super().select(state)
+            self.last_info["branch"] = "active_commit"
+        else:
+            choice = ActiveRule.select(self, state)
+            self.last_info["branch"] = "active"
+        return choice
+
+
 class ActiveHalvingRule(ActiveRule):
     """active_halving: ``active``'s choice, among the survivors of a successive-halving schedule.
 
@@ -824,6 +876,7 @@ RULES: dict[str, type[SelectionRule]] = {
         UCBRule,
         ActiveCommitRule,
         ActiveHedgeRule,
+        ActiveAutoRule,
         ActiveHalvingRule,
         SuccessiveHalvingRule,
         D3RBRule,
