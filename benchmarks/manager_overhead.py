@@ -130,7 +130,8 @@ def paper_scale_components(
     from sb3_active.online.checks import resolve_env_factories
     from sb3_active.online.evaluation import EvaluationProtocol
     from sb3_active.online.lineage import Lineage
-    from sb3_active.selection.strategies import SelectionState, make_rule
+    from sb3_active.selection.rules import make_rule
+    from sb3_active.selection.state import SelectionState
     from sb3_active.storage import atomic_write_json
 
     model = SAC("MlpPolicy", env_id, learning_starts=0, buffer_size=1_000_000, seed=0)

@@ -406,7 +406,7 @@ def _replayed_values(bank: Any, choices: list[int]) -> list[float]:
 
 # ---------------------------------------------------------------------------------------- analysis
 def rule_names() -> list[str]:
-    from sb3_active.selection.strategies import RULES
+    from sb3_active.selection.rules import RULES
 
     names = [r for r in RULE_ORDER if r in RULES]
     return names + sorted(r for r in RULES if r not in names)
@@ -477,7 +477,7 @@ def score_rules(bank: Any, rules: dict[str, Any], probs: list[tuple[np.ndarray, 
     """Normalized score of every rule on every problem: ``{rule: (n_problems,)}``; rules with an RNG
     (``random``, ``fts``) are averaged over ``replay_seeds`` seeds per problem."""
     from sb3_active.selection.bank import replay
-    from sb3_active.selection.strategies import make_rule
+    from sb3_active.selection.rules import make_rule
 
     scores = {name: np.zeros(len(probs)) for name in rules}
     for p, (idx, pseed) in enumerate(probs):

@@ -45,7 +45,7 @@ import numpy as np
 from scipy.stats import bootstrap
 
 from sb3_active.selection.bank import replay
-from sb3_active.selection.strategies import SelectionRule, make_rule
+from sb3_active.selection.rules import SelectionRule, make_rule
 from sb3_active.selection.synthetic import (
     MIXES,
     SHIFTED_MIXES,

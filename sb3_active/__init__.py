@@ -1,6 +1,6 @@
 """sb3-active: offline-to-online RL with active policy selection for stable-baselines3.
 
-Public names are imported lazily, so ``import sb3_active.selection.strategies`` (pure numpy)
+Public names are imported lazily, so ``import sb3_active.selection.rules`` (pure numpy)
 does not pay for torch, and ``from sb3_active import IQL`` works as usual.
 """
 
@@ -34,7 +34,7 @@ _EXPORTS: dict[str, str] = {
     "pretrain": "sb3_active.offline",
     # selection core
     "forecast": "sb3_active.selection.forecasting",
-    "make_rule": "sb3_active.selection.strategies",
+    "make_rule": "sb3_active.selection.rules",
     "CurveBank": "sb3_active.selection.bank",
     "replay": "sb3_active.selection.bank",
     # online stage

@@ -382,7 +382,8 @@ def test_evaluate_pretrained_live_equals_replay_and_logs_real_iteration_0_values
     assert selector.manager.state.pretrained_values == [float(v) for v in bank.values[:, 0]]
     # without the option the same budget pays for more iterations: the K evaluations are charged
     assert selector.manager.state.n_iterations == n
-    from sb3_active.selection.strategies import check_budget, make_rule
+    from sb3_active.selection.budget import check_budget
+    from sb3_active.selection.rules import make_rule
 
     assert check_budget(make_rule("active"), K, budget, TRAIN, EVAL) == n + 1
     # TensorBoard: iteration 0 of each lineage is π⁰'s measured value (no v_R placeholder at x = 0)

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from sb3_active.selection.bank import CurveBank, replay
-from sb3_active.selection.strategies import RULES, SelectionState, check_budget, make_rule
+from sb3_active.selection.budget import check_budget
+from sb3_active.selection.rules import RULES, make_rule
+from sb3_active.selection.state import SelectionState
 
 
 def small_bank(true_values: bool = False) -> CurveBank:

@@ -16,10 +16,12 @@ from sb3_active.selection.forecasting import EPS_REL, Forecast, forecast, foreca
 
 PURE_MODULES = [
     "sb3_active.selection.forecasting",
-    "sb3_active.selection.strategies",
+    "sb3_active.selection.state",
+    "sb3_active.selection.budget",
+    "sb3_active.selection.rules",
     "sb3_active.selection.bank",
     "sb3_active.selection.synthetic",
-    "sb3_active.selection.planning",
+    "sb3_active.selection.known_distributions",
 ]
 
 

@@ -13,7 +13,7 @@ import pytest
 
 import sb3_active
 from sb3_active import selection
-from sb3_active.selection.strategies import RULES, make_rule
+from sb3_active.selection.rules import RULES, make_rule
 from sb3_active.selection.synthetic import make_synthetic_bank
 
 ROOT = Path(__file__).parents[1]
@@ -79,7 +79,7 @@ def test_every_rule_is_registered_and_rebuilds_from_its_parameters() -> None:
         "import sb3_active",
         "import sb3_active.selection.forecasting",
         "from sb3_active.selection.forecasting import forecast",
-        "import sb3_active.selection.strategies",
+        "import sb3_active.selection.rules",
         "import sb3_active.selection",
     ],
 )

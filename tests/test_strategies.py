@@ -10,17 +10,16 @@ import numpy as np
 import pytest
 
 from sb3_active.selection.forecasting import forecast
-from sb3_active.selection.strategies import (
+from sb3_active.selection.rules import (
     RULES,
     ActiveRule,
     SelectionRule,
-    SelectionState,
-    _first_argmax,
-    _first_argmin,
     improvement_evidence,
     make_rule,
     pooled_noise,
 )
+from sb3_active.selection.rules.base import _first_argmax, _first_argmin
+from sb3_active.selection.state import SelectionState
 
 
 def run_loop(

@@ -19,7 +19,8 @@ from sb3_active.experiments.zoo import (
     parse_policy_kwargs,
     resolve_hyperparams,
 )
-from sb3_active.selection.strategies import RULES, iterations_in_budget, make_rule
+from sb3_active.selection.budget import iterations_in_budget
+from sb3_active.selection.rules import RULES, make_rule
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -252,7 +253,7 @@ def test_n_iterations_charges_evaluation_by_episodes_like_the_live_run(tmp_path:
 
 def test_evaluate_pretrained_key_charges_the_pretrained_evaluations(tmp_path: Path):
     """evaluate_pretrained: true takes K evaluations off the top of the budget, as the live run plans it."""
-    from sb3_active.selection.strategies import check_budget
+    from sb3_active.selection.budget import check_budget
 
     config = load_config(with_changes(tmp_path, "eval_steps: 200", "eval_steps: 200\n  evaluate_pretrained: true"))
     assert config.evaluate_pretrained and config.to_dict()["evaluate_pretrained"] is True

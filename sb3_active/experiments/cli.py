@@ -199,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     p.add_argument("bank", help="bank.json written by `sb3-active bank`")
-    from sb3_active.selection.strategies import RULES
+    from sb3_active.selection.rules import RULES
 
     p.add_argument(
         "--rules",

@@ -368,13 +368,13 @@ def online_iterations(config: ExperimentConfig, data: Any) -> tuple[int, int]:
 
     The evaluation's cost bound is the live run's (``EvaluationProtocol.cost_bound`` on the
     dataset's evaluation env: ``eval_steps``, or ``eval_episodes ×`` its time limit), and N is the
-    selection core's (``strategies.check_budget``), so a curve bank records the N the live run spends.
+    selection core's (``selection.budget.check_budget``), so a curve bank records the N the live run spends.
 
     :raises BudgetError: the budget cannot pay for what the rule needs
     """
     from sb3_active.online.checks import dataset_env_factories
     from sb3_active.online.evaluation import EvaluationProtocol
-    from sb3_active.selection.strategies import check_budget
+    from sb3_active.selection.budget import check_budget
 
     eval_env = dataset_env_factories(data, config.fixed_reset_seed)[1]()
     try:

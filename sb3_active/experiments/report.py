@@ -378,7 +378,7 @@ def replay_rules(bank: Any, rules: Sequence[str], seeds: Sequence[int] = (0,), r
     :return: one row per rule: mean and std over seeds of the normalized score, regret and value
     """
     from sb3_active.selection.bank import replay
-    from sb3_active.selection.strategies import make_rule
+    from sb3_active.selection.rules import make_rule
 
     pretrained_first = bool((getattr(bank, "metadata", None) or {}).get("evaluate_pretrained", False))
     rows = []

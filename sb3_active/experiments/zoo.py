@@ -65,14 +65,8 @@ from typing import Any
 import yaml
 
 from sb3_active.errors import BudgetError, ConfigError
-from sb3_active.selection.strategies import (
-    RULES,
-    SelectionRule,
-    check_budget,
-    iterations_in_budget,
-    make_rule,
-    rule_parameters,
-)
+from sb3_active.selection.budget import check_budget, iterations_in_budget
+from sb3_active.selection.rules import RULES, SelectionRule, make_rule, rule_parameters
 
 __all__ = [
     "CandidateSpec",
@@ -405,7 +399,7 @@ class ExperimentConfig:
     """A validated experiment (one top-level key of a zoo YAML file).
 
     Budget accounting follows SPEC §1 and is the selection core's
-    (``sb3_active.selection.strategies.iterations_in_budget``): ``n_iterations = budget // (train_steps
+    (``sb3_active.selection.budget.iterations_in_budget``): ``n_iterations = budget // (train_steps
     + eval_cost)``, where an evaluation costs ``eval_steps``, or ``eval_episodes × eval_time_limit``
     when evaluating by episodes (what the live run charges at most).
 
@@ -1115,7 +1109,7 @@ def _parse_dataset(v: _Validator, raw: Any) -> DatasetSpec:
 
 
 def _parse_rule(v: _Validator, raw: Mapping[str, Any]) -> tuple[str, dict[str, Any], SelectionRule]:
-    """``rule`` and ``rule_kwargs``, checked by the selection core (``strategies.make_rule``)."""
+    """``rule`` and ``rule_kwargs``, checked by the selection core (``selection.rules.make_rule``)."""
     rule = v.string("rule", raw.get("rule", "active"))
     if rule not in RULES:
         raise v.error("rule", f"unknown rule {rule!r}", ", ".join(sorted(RULES)))

@@ -62,7 +62,7 @@ from sb3_active.online.manager import (
     run_progress,
 )
 from sb3_active.online.recording import record_curve_bank, record_lineage
-from sb3_active.selection.strategies import SelectionRule, make_rule
+from sb3_active.selection.rules import SelectionRule, make_rule
 from sb3_active.storage import atomic_write_bytes, atomic_write_json, read_json_file
 
 __all__ = ["ActiveO2O", "LineageError", "RunDirError", "record_curve_bank", "record_lineage"]

@@ -1,6 +1,6 @@
 """``ActiveSelectionManager``: the online loop behind ``ActiveO2O``.
 
-The loop is the selection core's own (``sb3_active.selection.strategies``)::
+The loop is the selection core's own (``sb3_active.selection.rules``)::
 
     while state.iterations_spent < state.n_iterations and (i := rule.select(state)) is not None:
         value = lineage[i].fine_tune + evaluate      # or evaluate π⁰ only, for rules that do not fine-tune
@@ -56,7 +56,9 @@ from sb3_active.offline import set_offline_data
 from sb3_active.online.checks import EnvFactory, import_class
 from sb3_active.online.evaluation import EvaluationProtocol, pseudo_value_record
 from sb3_active.online.lineage import Lineage
-from sb3_active.selection.strategies import SelectionRule, SelectionState, check_budget, iterations_in_budget
+from sb3_active.selection.budget import check_budget, iterations_in_budget
+from sb3_active.selection.rules import SelectionRule
+from sb3_active.selection.state import SelectionState
 from sb3_active.storage import (
     atomic_write,
     atomic_write_bytes,
@@ -269,7 +271,7 @@ class ActiveSelectionManager:
     def plan(self, budget: int) -> int:
         """Check ``budget`` for the rule and the lineages before anything is spent; return N.
 
-        :raises BudgetError: the budget cannot pay for what the rule needs (``strategies.check_budget``)
+        :raises BudgetError: the budget cannot pay for what the rule needs (``selection.budget.check_budget``)
         """
         n_iterations = check_budget(
             self.rule, len(self.lineages), budget, self.train_steps, self.eval_cost,

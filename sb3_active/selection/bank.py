@@ -6,7 +6,7 @@ policy), each lineage fine-tuned alone for the whole budget. Lineages never
 share data or weights, so a lineage's trajectory does not depend on the order in
 which a rule visits it, and every selection rule can be *replayed* on the bank
 exactly and for free: :func:`replay` runs the same loop as the live run
-(``sb3_active.selection.strategies``), reading each new estimate from the bank instead of
+(``sb3_active.selection.rules``), reading each new estimate from the bank instead of
 fine-tuning a model.
 
 Scoring (SPEC §1, §6): the oracle is the highest *true* value over every lineage
@@ -28,7 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from sb3_active.selection.strategies import SelectionRule, SelectionState, check_budget, make_rule
+from sb3_active.selection.budget import check_budget
+from sb3_active.selection.rules import SelectionRule, make_rule
+from sb3_active.selection.state import SelectionState
 
 __all__ = ["CURVE_BANK_FORMAT", "CURVE_BANK_VERSION", "CurveBank", "Outcome", "replay"]
 
@@ -319,7 +321,7 @@ def replay(
 ) -> Outcome:
     """Replay a selection rule on a curve bank, exactly as a live run would choose.
 
-    :param rule: a rule, or a name of ``sb3_active.selection.strategies.RULES`` (default parameters)
+    :param rule: a rule, or a name of ``sb3_active.selection.rules.RULES`` (default parameters)
     :param bank: the curve bank
     :param n_iterations: budget in iterations, ``N ≤ bank.n_iterations`` (default: the bank's N);
         the horizon ``min(w, N − j)`` and the oracle use this N

@@ -8,7 +8,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from sb3_active.selection.planning import solve_known_distributions
+from sb3_active.selection.known_distributions import solve_known_distributions
 
 
 def paper_arms(p: float) -> list[dict[float, float]]:

@@ -1,0 +1,78 @@
+"""Budget arithmetic: how many iterations a budget of transitions pays for, and whether it is enough for a rule."""
+
+from __future__ import annotations
+
+from sb3_active.errors import BudgetError
+from sb3_active.selection.rules.base import SelectionRule
+
+__all__ = ["check_budget", "iterations_in_budget"]
+
+def iterations_in_budget(budget: int, train_steps: int, eval_steps: int) -> int:
+    """``N = budget // (train_steps + eval_steps)``: the fine-tuning iterations ``budget`` transitions pay for.
+
+    The one place this arithmetic lives: the live run, replay, configs and resumes all ask it.
+    ``eval_steps`` is an evaluation's cost bound (``eval_episodes ×`` the time limit when evaluating by episodes).
+    """
+    return int(budget) // (int(train_steps) + int(eval_steps))
+
+
+def check_budget(
+    rule: SelectionRule,
+    n_lineages: int,
+    budget: int,
+    train_steps: int,
+    eval_steps: int,
+    evaluate_pretrained: bool = False,
+) -> int:
+    """Check, before any budget is spent, that ``budget`` is enough for ``rule`` on ``n_lineages``.
+
+    :param rule: the selection rule
+    :param n_lineages: number K of candidates
+    :param budget: online budget in environment transitions
+    :param train_steps: fine-tuning transitions per iteration
+    :param eval_steps: evaluation transitions per iteration (and per pretrained evaluation of ``best``)
+    :param evaluate_pretrained: every pretrained policy π⁰ⁱ is evaluated first, charged (``K · eval_steps``
+        off the top; their estimates count for ``v*`` and may be returned, the forecasts still start from
+        ``v_R``, SPEC §2); only for rules that fine-tune (``best``/``random`` do not)
+    :return: ``N = (budget − [K · eval_steps]) // (train_steps + eval_steps)``, the fine-tuning iterations the
+        budget pays for
+    :raises BudgetError: (a ``ValueError``) the budget cannot pay for what the rule needs at least
+        (``rule.min_transitions``: one iteration per candidate for ``active``/``ucb``/``fta``/...,
+        one iteration for ``fts``, K evaluations for ``best``), or a count is not an integer
+    """
+    for label, x, low in (
+        ("budget", budget, 0),
+        ("train_steps", train_steps, 1),
+        ("eval_steps", eval_steps, 1),
+    ):
+        if isinstance(x, bool) or int(x) != x or x < low:
+            raise BudgetError(f"{label} must be an integer >= {low}, got {x!r}.")
+    if evaluate_pretrained:
+        if not rule.fine_tunes:
+            raise BudgetError(
+                f"evaluate_pretrained: rule {rule.name!r} does not fine-tune: it returns a pretrained "
+                "policy itself (best evaluates each once, random none). Fix: drop evaluate_pretrained, or use a rule "
+                "that fine-tunes."
+            )
+        upfront = int(n_lineages) * int(eval_steps)
+        if upfront > budget:
+            raise BudgetError(
+                f"evaluate_pretrained: evaluating the {n_lineages} pretrained policies costs {upfront} transitions, "
+                f"more than the budget of {budget}; raise the budget or drop evaluate_pretrained."
+            )
+        budget = int(budget) - upfront
+    n_iterations = iterations_in_budget(budget, train_steps, eval_steps)
+    needed = rule.min_transitions(n_lineages, int(train_steps), int(eval_steps))
+    if needed > budget:
+        if rule.fine_tunes:
+            why = (
+                f"{rule.min_iterations(n_lineages)} iteration(s) of {train_steps} + {eval_steps} transitions"
+            )
+        else:
+            why = f"{n_lineages} evaluations of {eval_steps} transitions"
+        after = f" after the {n_lineages} pretrained evaluations" if evaluate_pretrained else ""
+        raise BudgetError(
+            f"a budget of {budget} transitions{after} is too small for rule {rule.name!r} with {n_lineages} "
+            f"candidates: it needs at least {needed} ({why}); raise the budget or use fewer candidates."
+        )
+    return n_iterations
