@@ -25,6 +25,18 @@ def pytest_configure(config) -> None:
     torch.set_num_threads(1)
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Every test starts with one torch thread (tiny networks: one intra-op thread is faster, and far
+    faster on a shared machine), and a test that changes the count does not leak it into the next."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 TINY_EXPERIMENT = """
 tiny:
   env_id: Pendulum-v1

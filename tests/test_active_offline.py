@@ -7,13 +7,11 @@ import numpy as np
 import pytest
 from stable_baselines3 import SAC
 
-from sb3_active import ActiveO2O
+from sb3_active import ActiveO2O, offline
 from sb3_active.callbacks import SelectionCallback
 from sb3_active.data import OfflineData
 from sb3_active.errors import RunDirError
 from sb3_active.online.checks import offline_data_of
-
-offline = pytest.importorskip("sb3_active.offline")
 
 TRAIN, EVAL, N = 50, 50, 5
 

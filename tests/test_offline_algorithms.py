@@ -30,16 +30,6 @@ from sb3_active.offline import (
     set_offline_data,
 )
 
-
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Tiny networks: one intra-op thread is faster, and far faster on a shared machine."""
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 OURS = ["td3bc", "rebrac", "iql", "cql", "calql", "awac"]
 TINY = {"net_arch": [32, 32]}
 

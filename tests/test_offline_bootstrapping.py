@@ -95,14 +95,6 @@ SETTINGS = {
 STEPS = {"cql": 1500, "calql": 1500, "awac": 3000}  # AWAC: its soft fixed point moves with the entropy
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 def _gym_env():
     import gymnasium as gym
 

@@ -27,14 +27,6 @@ B, OBS_DIM, ACT_DIM = 8, 3, 2
 TOL = 1e-5
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 class _Env(gym.Env):
     observation_space = spaces.Box(-1.0, 1.0, (OBS_DIM,), np.float32)
     action_space = spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)

@@ -14,15 +14,6 @@ from sb3_active.offline import losses
 from sb3_active.offline.networks import EnsembleCritic, gaussian_log_prob, squashed_gaussian_sample
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Tiny networks: one intra-op thread is faster, and far faster on a shared machine."""
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 def t(x) -> th.Tensor:
     return th.tensor(x, dtype=th.float32)
 

@@ -14,15 +14,6 @@ from gymnasium import spaces
 from sb3_active.data import OfflineData
 from sb3_active.offline import ALGORITHMS, CalQL, OfflineReplayBuffer, ReBRAC
 
-
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 OBS = spaces.Box(-10.0, 10.0, (2,), np.float32)
 ACT = spaces.Box(-1.0, 1.0, (1,), np.float32)
 TINY = {"net_arch": [16, 16]}
