@@ -13,6 +13,7 @@ __all__ = [
     "CallbackError",
     "ConfigError",
     "DatasetError",
+    "DiskFullError",
     "ExperimentError",
     "LineageError",
     "RunDirError",
@@ -51,6 +52,19 @@ class RunDirError(SB3ActiveError, ValueError):
 
 class ExperimentError(SB3ActiveError, RuntimeError):
     """An experiment cannot go on as asked; the message names the cause and the fix."""
+
+
+class DiskFullError(SB3ActiveError, OSError):
+    """No space is left on the device a run directory (or dataset) is written to; the message names the folder.
+
+    An ``OSError`` too (``errno`` ``ENOSPC`` or ``EDQUOT``), as the failed write it replaces.
+    """
+
+    def __init__(self, message: str, code: int | None = None) -> None:
+        import errno
+
+        super().__init__(message)
+        self.errno = code if code is not None else errno.ENOSPC
 
 
 class RunDirLockedError(RunDirError):

@@ -8,6 +8,7 @@ Torch-free, so the selection core uses it too.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -22,6 +23,9 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "check_zip_file",
+    "disk_full",
+    "is_number",
+    "json_schema_problem",
     "read_json_file",
     "temp_path",
     "to_jsonable",
@@ -41,18 +45,42 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any]
     :return: ``path``
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path)
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         with open(tmp, "wb") as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if disk_full(exc):
+            raise disk_full_error(path, exc) from None
         raise
     return path
+
+
+#: the errnos of a write refused for want of space (a full device, a user quota)
+_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
+
+def disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` is a write refused for want of space (``ENOSPC``, ``EDQUOT``)."""
+    return isinstance(exc, OSError) and exc.errno in _NO_SPACE
+
+
+def disk_full_error(path: str | os.PathLike[str], exc: OSError | None = None) -> Exception:
+    """The one clear error (``sb3_active.errors.DiskFullError``) for a write to ``path`` that found no space;
+    the old file, if any, is intact (the write went to a temp file)."""
+    from sb3_active.errors import DiskFullError
+
+    path = Path(path)
+    return DiskFullError(
+        f"no space left on the device of '{path.parent}' (writing '{path.name}'; the file there is unchanged). "
+        "Fix: free space on that device (or move the folder to one with room), then run the same command again.",
+        exc.errno if exc is not None and exc.errno in _NO_SPACE else errno.ENOSPC,
+    )
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
@@ -89,13 +117,23 @@ def to_jsonable(obj: Any, finite: bool = False) -> Any:
 
 
 def read_json_file(
-    path: str | os.PathLike[str], what: str = "file", fix: str = "", error: type[Exception] | None = None
+    path: str | os.PathLike[str],
+    what: str = "file",
+    fix: str = "",
+    error: type[Exception] | None = None,
+    keys: tuple[str, ...] = (),
+    numbers: tuple[str, ...] = (),
 ) -> Any:
     """``json.loads`` of ``path``, or one clear error naming the file (missing, unreadable, truncated, not JSON).
+
+    Every JSON file of a run directory is read through this function, so a garbled, truncated or edited
+    file is one error naming it and the fix, never a traceback.
 
     :param what: what the file is, for the message (e.g. ``"the run's commit point"``)
     :param fix: how to recover, appended to the message
     :param error: the exception class (default: ``sb3_active.errors.RunDirError``)
+    :param keys: with ``keys``, the file must hold a JSON object with these keys
+    :param numbers: keys (of ``keys``) whose values must be numbers (not ``bool``)
     """
     from sb3_active.errors import RunDirError
 
@@ -103,12 +141,34 @@ def read_json_file(
     path = Path(path)
     try:
         text = path.read_bytes().decode("utf-8")
-        return json.loads(text)
+        value = json.loads(text)
     except FileNotFoundError:
         problem = "is missing"
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         problem = f"cannot be read as JSON ({type(exc).__name__}: {str(exc)[:200]}; truncated or corrupt?)"
+    else:
+        problem = json_schema_problem(value, keys, numbers) if keys or numbers else None
+        if problem is None:
+            return value
     raise error(f"'{path}' ({what}) {problem}." + (f" Fix: {fix}" if fix else "")) from None
+
+
+def json_schema_problem(value: Any, keys: tuple[str, ...] = (), numbers: tuple[str, ...] = ()) -> str | None:
+    """What makes ``value`` not a JSON object with ``keys`` (and numbers under ``numbers``), or ``None``."""
+    if not isinstance(value, dict):
+        return f"is not the expected JSON object (it holds a {type(value).__name__}; edited or foreign?)"
+    missing = [k for k in (*keys, *numbers) if k not in value]
+    if missing:
+        return f"has no key {missing[0]!r} (incomplete or edited?)"
+    for key in numbers:
+        if not is_number(value[key]):
+            return f"has a non-numeric {key!r}: {str(value[key])[:80]!r} (edited?)"
+    return None
+
+
+def is_number(value: Any) -> bool:
+    """A JSON number (``int`` or ``float``, not ``bool``; ``NaN`` counts, as ``json`` reads it)."""
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def check_zip_file(

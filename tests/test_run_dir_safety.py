@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 import shutil
 import signal
 import subprocess
@@ -16,6 +17,7 @@ from pathlib import Path
 import gymnasium as gym
 import pytest
 from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_active import ActiveO2O
 from sb3_active.errors import RunDirError
@@ -237,3 +239,177 @@ def test_pseudo_value_is_measured_once_persisted_and_not_remeasured_after_a_cras
     assert len(calls) == 1
     assert again.manager.state.pseudo_value == record["value"]
     assert again.ledger.spent == BUDGET  # the v_R transitions are outside the budget, by design
+
+
+# ---------------------------------------------------- 8. state.json never chooses what is unpickled (issue 21)
+def _edit_state(run_dir: Path, edit) -> None:
+    state = json.loads((run_dir / "state.json").read_text())
+    edit(state)
+    (run_dir / "state.json").write_text(json.dumps(state))
+
+
+def _planted_model_zip(source: Path, target: Path, marker: Path) -> None:
+    """A copy of an SB3 model zip whose ``data`` holds a cloudpickled entry that touches ``marker`` when loaded."""
+    import base64
+    import zipfile
+
+    import cloudpickle
+
+    with zipfile.ZipFile(source) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(members["data"])
+    data["policy_class"] = {":type:": "<class 'type'>",
+                            ":serialized:": base64.b64encode(cloudpickle.dumps(_Planted(marker))).decode()}
+    members["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(target, "w") as archive:
+        for name, content in members.items():
+            archive.writestr(name, content)
+
+
+@pytest.mark.parametrize("plant", ["pickle buffer", "model outside the lineage", "best outside best/"])
+def test_an_edited_state_json_never_chooses_a_file_to_unpickle(run_copy, tmp_path, plant):
+    marker = tmp_path / "pwned"
+    a = run_copy / "lineages" / "a"
+    if plant == "pickle buffer":  # the model saves rows, so the run never wrote a pickled buffer
+        (a / "buffer_it2.pkl").write_bytes(pickle.dumps(_Planted(marker)))
+
+        def edit(state):
+            state["lineages"][0].update(buffer_mode="pickle", buffer="buffer_it2.pkl")
+        message = r"saved its replay buffer as 'pickle'.*'rows'"
+    elif plant == "model outside the lineage":
+        _planted_model_zip(a / "model_it2.zip", tmp_path / "planted.zip", marker)
+
+        def edit(state):
+            state["lineages"][0]["model"] = "../../../planted.zip"
+        message = r"names '\.\./\.\./\.\./planted\.zip' as its model; a run writes 'model_it2\.zip'"
+    else:
+        _planted_model_zip(a / "model_it2.zip", run_copy / "lineages" / "planted.zip", marker)
+
+        def edit(state):
+            state["best"]["file"] = "../lineages/planted.zip"
+        message = r"best-policy record names '\.\./lineages/planted\.zip'"
+    _edit_state(run_copy, edit)
+    with pytest.raises(RunDirError, match=message):
+        ActiveO2O.load(run_copy).learn(BUDGET)  # learn() loads the best policy: the third plant's target
+    assert not marker.exists()
+
+
+def test_a_run_dir_holds_no_absolute_path_and_a_moved_one_logs_tensorboard_in_its_new_place(tmp_path):
+    from sb3_active.callbacks.selection import SelectionCallback
+
+    class _StopAfter(SelectionCallback):
+        def on_iteration_end(self, run, record):
+            if len(run.history) == 2:
+                raise KeyboardInterrupt
+
+    old, new = tmp_path / "old", tmp_path / "moved"
+    selector = make_selector(old / "run", tensorboard_log=old / "tb", callbacks=[_StopAfter()])
+    with pytest.raises(KeyboardInterrupt):
+        selector.learn(BUDGET)
+    selector.close()
+    shutil.move(old, new)
+    for path in (new / "run").rglob("*"):
+        if path.is_file():
+            assert str(old).encode() not in path.read_bytes(), path
+    assert json.loads((new / "run" / "config.json").read_text())["tensorboard_log"] == "../tb"
+    before = {p.relative_to(new) for p in (new / "tb").rglob("events.out.tfevents*")}
+    resumed = ActiveO2O.load(new / "run")
+    resumed.learn(BUDGET)
+    resumed.close()
+    assert len(resumed.history) == 4 and not old.exists()  # nothing written in the old place
+    after = {p.relative_to(new) for p in (new / "tb").rglob("events.out.tfevents*")}
+    assert after - before  # the resumed iterations' events are in the new place
+    for path in (new / "run").rglob("*"):
+        if path.is_file():
+            assert str(old).encode() not in path.read_bytes(), path
+
+
+# ------------------------------------------------------------- 9. inflight.json deleted: nothing lost (issue 21)
+class _Interrupt(BaseCallback):
+    """Ctrl-C at the 20th step of the run's third iteration."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.counter = [0]
+
+    def __deepcopy__(self, memo):
+        return self  # one shared counter over the lineages' copies
+
+    def _on_training_start(self) -> None:
+        self.counter[0] += 1
+        self.step = 0
+
+    def _on_step(self) -> bool:
+        self.step += 1
+        if self.counter[0] == 3 and self.step == 20:
+            raise KeyboardInterrupt
+        return True
+
+
+def test_a_deleted_or_garbled_journal_charges_the_whole_interrupted_iteration(tmp_path):
+    run_dir = tmp_path / "run"
+    selector = make_selector(run_dir, callbacks=[_Interrupt()])
+    with pytest.raises(KeyboardInterrupt):
+        selector.learn(BUDGET)
+    selector.close()
+    assert json.loads((run_dir / "inflight.json").read_text())["spent"] == 20
+    (run_dir / "inflight.json").write_text('{"base_comm')
+    with pytest.raises(RunDirError, match=r"Fix: delete it to resume: .*iteration 2 of lineage 'a' started, so its "
+                                          rf"whole planned cost \({TRAIN + EVAL} transitions"):
+        ActiveO2O.load(run_dir)
+    (run_dir / "inflight.json").unlink()  # what that error says to do
+    resumed = ActiveO2O.load(run_dir)
+    (entry,) = resumed.manager.interruptions
+    assert entry["lost"] == TRAIN + EVAL == resumed.ledger.total("lost") and entry["spent_logged"] is None
+    resumed.learn(BUDGET)
+    assert resumed.ledger.total("lost") == TRAIN + EVAL and resumed.ledger.spent <= BUDGET
+    resumed.close()
+
+
+# ----------------------------------------------------------------------- 10. a full disk (issue 21)
+def test_a_full_disk_in_the_run_dir_is_one_clear_error_and_loses_nothing(finished, tmp_path, monkeypatch):
+    import errno
+
+    from sb3_active.errors import DiskFullError, SB3ActiveError
+    from sb3_active.online.lineage import Lineage
+
+    full = [False]
+    real_fsync, real_save = os.fsync, Lineage.save
+
+    def fsync(fd):
+        if full[0]:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_fsync(fd)
+
+    def save(self, folder, keep_previous=False):
+        full[0] = self.iteration == 2  # the disk fills as the third iteration's files are written
+        return real_save(self, folder, keep_previous)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(Lineage, "save", save)
+    run_dir = tmp_path / "run"
+    selector = make_selector(run_dir)
+    with pytest.raises(DiskFullError, match=rf"no space left on the device of '{re.escape(str(run_dir))}.*Fix: free") as info:
+        selector.learn(BUDGET)
+    assert isinstance(info.value, SB3ActiveError) and info.value.errno == errno.ENOSPC
+    assert "kept in memory" in str(info.value) and len(selector.history) == 2
+    full[0] = False
+    monkeypatch.setattr(Lineage, "save", real_save)  # space freed: the same object saves it, then goes on
+    selector.learn(BUDGET)
+    assert selector.ledger.total("lost") == 0 and selector.ledger.spent == BUDGET
+    reference = json.loads((finished / "history.json").read_text())  # the same run, never short of space
+    assert [r["value"] for r in selector.history] == [r["value"] for r in reference]
+    selector.close()
+    # a process that ends before space is freed: resume charges exactly that iteration as lost
+    run_dir = tmp_path / "run2"
+    monkeypatch.setattr(Lineage, "save", save)
+    selector = make_selector(run_dir)
+    with pytest.raises(DiskFullError):
+        selector.learn(BUDGET)
+    selector.close()
+    full[0] = False
+    monkeypatch.setattr(Lineage, "save", real_save)
+    resumed = ActiveO2O.load(run_dir)
+    (entry,) = resumed.manager.interruptions
+    assert entry["lost"] == TRAIN + EVAL and len(resumed.history) == 2
+    resumed.close()

@@ -20,7 +20,14 @@ from pathlib import Path
 from typing import Any
 
 from sb3_active.errors import ConfigError, ExperimentError
-from sb3_active.experiments.layout import RunPaths, read_experiment, run_paths, write_json
+from sb3_active.experiments.layout import (
+    RunPaths,
+    read_candidate,
+    read_experiment,
+    read_online_settings,
+    run_paths,
+    write_json,
+)
 from sb3_active.experiments.parallel import Job, run_jobs
 from sb3_active.experiments.zoo import (
     CandidateSpec,
@@ -455,6 +462,9 @@ def pretrain_candidate(
     pretrain(model, data, candidate.pretrain_steps, callback=callback, progress_bar=False,
              schedule_steps=schedule_steps)
     seconds = time.perf_counter() - start
+    # saved without its absolute tensorboard_log (SB3 keeps it in the zip): the online stage and the curve
+    # bank point each model's logger at the run dir's own tb/ folder, wherever the run dir is then
+    model.tensorboard_log = None
     path = atomic_write(model_path, model.save)
     env.close()
     return {
@@ -567,7 +577,7 @@ def pretrain_candidates(
     for i, candidate in enumerate(config.candidates):
         info_path = paths.candidate_file(candidate.name)
         if _pretrained(paths, candidate.name):
-            info = json.loads(info_path.read_text())
+            info = read_candidate(paths, candidate.name)
             if _pretrain_view(info.get("spec")) != _pretrain_view(candidate.to_dict()):
                 raise ExperimentError(
                     f"{info_path} was pretrained with another spec than candidate '{candidate.name}' of "
@@ -607,6 +617,8 @@ def pretrain_candidates(
         def finished(j: int, summary: dict[str, Any]) -> str:
             i = index_of_job[j]
             candidate = config.candidates[i]
+            # relative to the seed folder, as every path a run dir stores (a moved run dir stays whole)
+            summary = {**summary, "model_path": paths.model_path(candidate.name).relative_to(paths.root).as_posix()}
             write_json(paths.candidate_file(candidate.name), {"spec": candidate.to_dict(), "summary": summary})
             summaries[i] = {**summary, "skipped": False}
             return candidate.name
@@ -685,7 +697,7 @@ def select(
     settings = {k: described[k] for k in ONLINE_KEYS if k in described}  # keys left out when unset stay out
     settings_file = paths.online_settings
     if paths.online_state.is_file():
-        before = json.loads(settings_file.read_text()) if settings_file.is_file() else settings
+        before = read_online_settings(paths) if settings_file.is_file() else settings
         changed = [
             f"{k}: {before.get(k)!r} -> {settings.get(k)!r}" for k in ONLINE_KEYS if before.get(k) != settings.get(k)
         ]
@@ -700,7 +712,10 @@ def select(
         from sb3_active.online.checks import dataset_env_factories
 
         train_env, eval_env = dataset_env_factories(data, config.fixed_reset_seed)
-        selector = ActiveO2O.load(str(paths.online), env=train_env, eval_env=eval_env, offline_data=data)
+        selector = ActiveO2O.load(
+            str(paths.online), env=train_env, eval_env=eval_env, offline_data=data,
+            tensorboard_log=str(paths.tensorboard / "online"),  # where the seed folder is now
+        )
         _say(f"Resuming the online stage in {paths.online}")
     else:
         models = load_pretrained(config, paths, data)
@@ -815,7 +830,16 @@ def record_bank(
     for i, candidate in enumerate(config.candidates):
         out = paths.bank / f"lineage_{i:03d}.json"
         if out.is_file():
-            rec = json.loads(out.read_text())
+            from sb3_active.errors import RunDirError
+            from sb3_active.storage import read_json_file
+
+            try:  # a record that does not read back (a kill, a full disk, an edit) is recorded again
+                rec = read_json_file(out, f"curve-bank record of lineage '{candidate.name}'", keys=("values",))
+                if not isinstance(rec["values"], list) or not all(isinstance(v, int | float) for v in rec["values"]):
+                    raise RunDirError(f"'{out}' holds non-numeric values")
+            except RunDirError as exc:
+                _say(f"{exc} It is recorded again.")
+                rec = {}
             same = (rec.get("name"), rec.get("n_iterations"), rec.get("seed"), rec.get("true_eval_episodes"))
             if same == (candidate.name, n, seed, true_eval_episodes):
                 records[i] = rec
@@ -887,13 +911,18 @@ def record_bank(
 def _bank_pseudo_value(config: ExperimentConfig, seed: int, paths: RunPaths, data: Any) -> float:
     """v_R for a curve bank: the online stage's measurement if it made one, else measured once and kept
     in ``bank/pseudo_value.json`` (its transitions are outside the budget, as the live run's)."""
+    from sb3_active.errors import RunDirError
     from sb3_active.online.checks import dataset_env_factories
     from sb3_active.online.evaluation import pseudo_value_record
+    from sb3_active.storage import read_json_file
 
     for path in (paths.online / "pseudo_value.json", paths.bank / "pseudo_value.json"):
-        try:
-            record = json.loads(path.read_text())
-        except (OSError, ValueError):
+        if not path.is_file():
+            continue
+        try:  # an unreadable record is measured again (outside the budget)
+            record = read_json_file(path, "the measured v_R", numbers=("value",))
+        except RunDirError as exc:
+            _say(f"{exc} v_R is measured again.")
             continue
         if isinstance(record, dict) and record.get("episodes") == 10 and record.get("seed") == seed:
             return float(record["value"])

@@ -18,19 +18,27 @@ The experiment stages (``sb3_active.experiments.experiment``) write it and the r
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from sb3_active.errors import ExperimentError
-from sb3_active.storage import atomic_write_json
+from sb3_active.storage import atomic_write_json, json_schema_problem, read_json_file
 
 if TYPE_CHECKING:
     from sb3_active.experiments.zoo import ExperimentConfig
 
-__all__ = ["RunPaths", "read_experiment", "read_online_state", "run_paths", "write_json"]
+__all__ = [
+    "RunPaths",
+    "read_candidate",
+    "read_experiment",
+    "read_online_settings",
+    "read_online_state",
+    "read_run_json",
+    "run_paths",
+    "write_json",
+]
 
 
 @dataclass(frozen=True)
@@ -96,10 +104,22 @@ def write_json(path: Path, obj: Any) -> Path:
     return atomic_write_json(path, obj, indent=2, allow_nan=True, default=str)
 
 
-def read_experiment(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
-    """The ``experiment.json`` of a run directory.
+def read_run_json(
+    path: Path, what: str, fix: str, keys: tuple[str, ...] = (), numbers: tuple[str, ...] = ()
+) -> Any:
+    """A JSON file of a run directory, or one :class:`ExperimentError` naming it and the fix
+    (``sb3_active.storage.read_json_file``: missing, garbled, truncated, or without ``keys``)."""
+    return read_json_file(path, what, fix, error=ExperimentError, keys=keys, numbers=numbers)
 
-    :raises ExperimentError: ``run_dir`` is not a run directory
+
+def _refuse(path: Path, what: str, problem: str, fix: str) -> ExperimentError:
+    return ExperimentError(f"'{path}' ({what}) {problem}. Fix: {fix}")
+
+
+def read_experiment(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """The ``experiment.json`` of a run directory (checked for the keys its readers index).
+
+    :raises ExperimentError: ``run_dir`` is not a run directory, or its ``experiment.json`` is unreadable
     """
     path = RunPaths(Path(run_dir)).experiment_file
     if not path.is_file():
@@ -107,9 +127,73 @@ def read_experiment(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
             f"{run_dir} is not an sb3-active run directory (no experiment.json). "
             "Fix: pass the seed folder written by `sb3-active run`, e.g. runs/<name>/seed_0."
         )
-    return json.loads(path.read_text())
+    what = "the run directory's experiment record"
+    fix = (
+        "restore it from a backup, or delete it and run `sb3-active run CONFIG` on this run directory again "
+        "with the config that made it (it is rewritten; the pretrained candidates are checked one by one)."
+    )
+    record = read_run_json(path, what, fix, keys=("experiment", "seed", "config", "config_file"))
+    config = record["config"]
+    problem = json_schema_problem(
+        config, ("candidates", "budget", "env_id", "dataset", "rule", "rule_kwargs", "train_steps", "eval_steps")
+    )
+    if problem is None and json_schema_problem(config["dataset"], ("id",)) is not None:
+        problem = "has no dataset id"
+    if problem is None and not (
+        isinstance(config["candidates"], list)
+        and all(json_schema_problem(c, ("name", "algo")) is None for c in config["candidates"])
+    ):
+        problem = "has no list of candidates with a name and an algo each"
+    if problem is not None:
+        raise _refuse(path, what, f"key 'config' {problem}", fix)
+    return record
+
+
+def read_candidate(paths: RunPaths, name: str) -> dict[str, Any]:
+    """The ``candidate.json`` of pretrained candidate ``name``: ``{"spec", "summary"}`` (checked)."""
+    fix = (
+        f"delete {paths.candidate_dir(name)} and run `sb3-active pretrain CONFIG` (or `run`) again to pretrain "
+        "that candidate again, or restore the file from a backup."
+    )
+    path = paths.candidate_file(name)
+    record = read_run_json(path, f"record of candidate '{name}'", fix, keys=("spec", "summary"))
+    if not isinstance(record["summary"], dict):
+        raise _refuse(path, f"record of candidate '{name}'", "has a 'summary' that is not an object", fix)
+    return record
+
+
+def read_online_settings(paths: RunPaths) -> dict[str, Any]:
+    """The settings the online stage was started with (``online_settings.json``)."""
+    fix = (
+        f"restore it from a backup, or delete {paths.online} to select again with the settings of the config "
+        "(the pretrained candidates are kept)."
+    )
+    record = read_run_json(paths.online_settings, "the settings the online stage was started with", fix)
+    if not isinstance(record, dict):
+        raise _refuse(paths.online_settings, "the settings the online stage was started with", "is not an object",
+                      fix)
+    return record
 
 
 def read_online_state(paths: RunPaths) -> dict[str, Any] | None:
-    """The online stage's committed ``state.json`` (``None`` before the stage has started)."""
-    return json.loads(paths.online_state.read_text()) if paths.online_state.is_file() else None
+    """The online stage's committed ``state.json`` (``None`` before the stage has started), checked for the
+    keys the report indexes; its history records are checked by ``report.history_records``."""
+    if not paths.online_state.is_file():
+        return None
+    fix = (
+        "restore it from a backup (it is the online stage's commit point and cannot be rebuilt), or delete "
+        f"{paths.online} to run the online stage again (its budget is then spent again)."
+    )
+    state = read_run_json(
+        paths.online_state, "the online stage's commit point", fix, keys=("history", "best", "selection")
+    )
+    problem = None
+    if not isinstance(state["history"], list):
+        problem = "has a 'history' that is not a list"
+    elif json_schema_problem(state["selection"], numbers=("n_iterations",)) is not None:
+        problem = "has no numeric 'selection.n_iterations'"
+    elif state["best"] is not None and json_schema_problem(state["best"], ("file",), ("value",)) is not None:
+        problem = f"has a 'best' record without a file name or a numeric value: {str(state['best'])[:120]!r}"
+    if problem is not None:
+        raise _refuse(paths.online_state, "the online stage's commit point", problem, fix)
+    return state

@@ -26,7 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from sb3_active.experiments.layout import RunPaths, read_experiment, read_online_state
+from sb3_active.errors import ExperimentError
+from sb3_active.experiments.layout import RunPaths, read_candidate, read_experiment, read_online_state
+from sb3_active.storage import json_schema_problem
 
 __all__ = [
     "IterationRecord",
@@ -85,18 +87,39 @@ class RunRecord:
 
 
 # ---------------------------------------------------------------------------- reading a run dir
-def history_records(raw: Sequence[dict[str, Any]]) -> list[IterationRecord]:
-    """The online stage's history records (``state.json``'s ``history``, one per iteration) for the report."""
-    return [
-        IterationRecord(
-            lineage=int(r["lineage"]),
-            transitions=int(r["transitions_spent"]),
-            cost=int(r["train_transitions"]) + int(r["eval_transitions"]),
-            value=float(r["value"]),
-            chosen_by=str(r.get("chosen_by") or ""),
+#: the numeric keys of a history record the report reads
+HISTORY_NUMBERS = ("lineage", "transitions_spent", "train_transitions", "eval_transitions", "value")
+
+
+def history_records(
+    raw: Sequence[dict[str, Any]], source: str | os.PathLike[str] = "state.json", n_lineages: int | None = None
+) -> list[IterationRecord]:
+    """The online stage's history records (``state.json``'s ``history``, one per iteration) for the report.
+
+    :param source: the file they come from, for the message of a record that is not numeric where it must be
+    :raises ExperimentError: a record without those keys, or with a non-numeric (or out-of-range lineage) value
+    """
+    out = []
+    for n, r in enumerate(raw):
+        problem = json_schema_problem(r, numbers=HISTORY_NUMBERS)
+        if problem is None and n_lineages is not None and not 0 <= int(r["lineage"]) < n_lineages:
+            problem = f"names lineage {r['lineage']!r} of {n_lineages}"
+        if problem is not None:
+            raise ExperimentError(
+                f"'{source}' (the online stage's commit point): history record {n} {problem}. Fix: restore the "
+                "file from a backup (it cannot be rebuilt), or delete the online/ folder to run the online stage "
+                "again (its budget is then spent again)."
+            )
+        out.append(
+            IterationRecord(
+                lineage=int(r["lineage"]),
+                transitions=int(r["transitions_spent"]),
+                cost=int(r["train_transitions"]) + int(r["eval_transitions"]),
+                value=float(r["value"]),
+                chosen_by=str(r.get("chosen_by") or ""),
+            )
         )
-        for r in raw
-    ]
+    return out
 
 
 def load_run(run_dir: str | os.PathLike[str]) -> RunRecord:
@@ -111,8 +134,8 @@ def load_run(run_dir: str | os.PathLike[str]) -> RunRecord:
     candidates: list[dict[str, Any]] = []
     for c in config["candidates"]:
         info_path = paths.candidate_file(c["name"])
-        summary = json.loads(info_path.read_text())["summary"] if info_path.is_file() else {}
-        candidates.append({"name": c["name"], "algo": c["algo"], "grid_point": c["grid_point"], **summary})
+        summary = read_candidate(paths, c["name"])["summary"] if info_path.is_file() else {}
+        candidates.append({"name": c["name"], "algo": c["algo"], "grid_point": c.get("grid_point"), **summary})
     state = read_online_state(paths)
     best = None if state is None else state["best"]
     return RunRecord(
@@ -120,7 +143,7 @@ def load_run(run_dir: str | os.PathLike[str]) -> RunRecord:
         experiment=experiment,
         names=names,
         candidates=candidates,
-        history=[] if state is None else history_records(state["history"]),
+        history=[] if state is None else history_records(state["history"], paths.online_state, len(names)),
         best=best,
         best_path=None if best is None else str(paths.online / "best" / best["file"]),
         budget=config["budget"],

@@ -79,6 +79,25 @@ def _build_rule(
     return make_rule(rule, **params)  # the selection core builds and checks it (an instance: no params)
 
 
+def _stored_path(path: str | os.PathLike | None, run_dir: Path) -> str | None:
+    """``path`` as ``config.json`` stores it: relative to ``run_dir`` when it lies in the run dir's folder
+    (``run_dir`` itself or beside it, e.g. ``<seed dir>/tb`` beside ``<seed dir>/online``), so a run dir
+    moved or copied with its folder resumes writing into its new place; else absolute."""
+    if path is None:
+        return None
+    target, home = Path(os.path.abspath(path)), Path(os.path.abspath(run_dir))
+    if target == home.parent or home.parent in target.parents:
+        return Path(os.path.relpath(target, home)).as_posix()
+    return str(target)
+
+
+def _resolved_path(stored: str | None, run_dir: Path) -> str | None:
+    """A path of ``config.json`` back in this file system: relative ones are relative to ``run_dir``."""
+    if stored is None:
+        return None
+    return stored if os.path.isabs(stored) else os.path.normpath(os.path.join(run_dir, stored))
+
+
 def _spec_json(env: Any) -> str | None:
     """The env's ``EnvSpec`` as JSON (id, time limit, kwargs, wrappers), if it has a serialisable one."""
     try:
@@ -139,7 +158,8 @@ class ActiveO2O:
     :param run_dir: where the run is persisted and resumed from (default: a new temp dir). If it already
         holds this run (same configuration, same pretrained models), the run resumes from disk and the
         models given are only checked against it; if it holds another run, ``RunDirError``
-    :param tensorboard_log: TensorBoard root for per-lineage scalars and each model's SB3 logs
+    :param tensorboard_log: TensorBoard root for per-lineage scalars and each model's SB3 logs (``config.json``
+        keeps it relative to ``run_dir`` when it lies inside or beside it: a moved run dir logs in its new place)
     :param seed: seed of everything the run draws (lineage streams, the rule's RNG, v_R)
     :param pseudo_value: ``v_R`` (SPEC §2); ``None``: measured on the eval env with a uniformly random policy
     :param pseudo_value_episodes: episodes of that measurement
@@ -232,12 +252,13 @@ class ActiveO2O:
             # only when set: the configs of runs made before the option compare equal
             **({"evaluate_pretrained": True} if evaluate_pretrained else {}),
             "journal_every": int(journal_every),
-            "tensorboard_log": None if tensorboard_log is None else os.fspath(tensorboard_log),
+            "tensorboard_log": None,  # stored relative to the run dir, below
             "log_interval": int(log_interval),
         }
         if run_dir is None:
             run_dir = tempfile.mkdtemp(prefix="sb3-active-run-")
         run_dir = Path(run_dir)
+        config["tensorboard_log"] = _stored_path(tensorboard_log, run_dir)
         self._hold_lock(run_dir)  # one writer per run dir: a second process fails here, naming the holder
         saved_config = self._read_config(run_dir)
         if saved_config is not None:
@@ -413,7 +434,8 @@ class ActiveO2O:
         verbose: int = 0,
         trust_pickles: bool = False,
     ) -> ActiveO2O:
-        """Reopen a run directory to resume (or inspect) its run.
+        """Reopen a run directory to resume (or inspect) its run (or the seed folder ``sb3-active run`` prints:
+        its ``online/`` run directory).
 
         The envs are rebuilt from ``envs.json`` (their declared ``EnvSpec``), never by running code from
         the run dir, unless the run's env factories were custom code that only a pickle could hold
@@ -426,11 +448,13 @@ class ActiveO2O:
         :param offline_data: the models' ``OfflineData`` (one object, a list, or a dict name -> data);
             default: ``load_dataset(<dataset id>)`` for lineages whose data came from a dataset id
         :param charge_lost: see ``ActiveO2O``
-        :param tensorboard_log: default: the run's own
+        :param tensorboard_log: default: the run's own (a relative one is relative to ``run_dir``)
         """
         run_dir = Path(run_dir)
         if not run_dir.is_dir():
             raise RunDirError(f"'{run_dir}' holds no started sb3-active run (not a directory). Fix: check the path.")
+        if not (run_dir / "config.json").exists() and (run_dir / "online" / "config.json").exists():
+            run_dir = run_dir / "online"  # the seed folder `sb3-active run` prints: its online stage's run dir
         lock = lock_run_dir(run_dir, "ActiveO2O.load")
         try:
             config = cls._read_config(run_dir)
@@ -455,7 +479,7 @@ class ActiveO2O:
         self = cls.__new__(cls)
         self._lock = lock
         self._lock_finalizer = weakref.finalize(self, lock.release)
-        tb = tensorboard_log if tensorboard_log is not None else config.get("tensorboard_log")
+        tb = tensorboard_log if tensorboard_log is not None else _resolved_path(config.get("tensorboard_log"), run_dir)
         self._setup(run_dir, config, lineages, rule, config["pseudo_value"], callbacks, tb, verbose)
         self.manager.resume_from_disk(charge_lost=charge_lost)
         return self
@@ -481,6 +505,7 @@ class ActiveO2O:
             config["seed"],
             offline,
             config["log_interval"],
+            names=config["names"],
         )
 
     @staticmethod

@@ -45,7 +45,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_active.callbacks.budget import BudgetCallback, BudgetLedger
 from sb3_active.callbacks.schedule import LineageProgressCallback
-from sb3_active.errors import LineageError
+from sb3_active.errors import LineageError, RunDirError
 from sb3_active.offline import set_offline_data
 from sb3_active.online.checks import EnvFactory, make_checked_env, offline_data_of
 from sb3_active.online.evaluation import Evaluation, EvaluationProtocol, run_evaluation
@@ -60,7 +60,7 @@ from sb3_active.online.rng import (
     isolated_rng,
     seed_global_rng,
 )
-from sb3_active.storage import atomic_write, atomic_write_json
+from sb3_active.storage import atomic_write, atomic_write_json, read_json_file
 
 __all__ = [
     "Lineage",
@@ -406,7 +406,18 @@ class Lineage:
         )
         lineage.iteration = t
         lineage.fine_tuned_steps = int(manifest.get("fine_tuned_steps", 0))
-        lineage.rng_state = json.loads((folder / manifest["rng"]).read_text())["rng"]
+        lineage.rng_state = read_json_file(folder / manifest["rng"], f"RNG streams of lineage '{lineage.name}'",
+                                           keys=("rng",))["rng"]
+        # the buffer's mode is the one save() writes for this model's buffer, never state.json's word alone:
+        # a 'pickle' manifest over a buffer that saves rows would unpickle a file the run never wrote
+        written = "rows" if supports_row_snapshots(model.replay_buffer) else "pickle"
+        if manifest["buffer_mode"] != written:
+            raise RunDirError(
+                f"'state.json' (the run's commit point) says lineage '{lineage.name}' saved its replay buffer as "
+                f"{manifest['buffer_mode']!r}, but its model's {type(model.replay_buffer).__name__} is saved as "
+                f"{written!r}: state.json was edited, and no {manifest['buffer']!r} is loaded. Fix: restore "
+                "state.json from a backup, or start a new run_dir."
+            )
         if manifest["buffer_mode"] == "rows":
             for k in range(t + 1):
                 load_buffer_rows(model.replay_buffer, folder / f"buffer_it{k}.npz")

@@ -51,17 +51,19 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_active.callbacks.budget import BudgetLedger
 from sb3_active.callbacks.selection import SelectionCallback
 from sb3_active.callbacks.user import check_user_callbacks, copy_for_lineage, flatten_callbacks
-from sb3_active.errors import CallbackError, RunDirError
+from sb3_active.errors import CallbackError, DiskFullError, RunDirError, SB3ActiveError
 from sb3_active.offline import set_offline_data
 from sb3_active.online.checks import EnvFactory, import_class
 from sb3_active.online.evaluation import EvaluationProtocol, pseudo_value_record
-from sb3_active.online.lineage import Lineage
+from sb3_active.online.lineage import Lineage, safe_dirname
 from sb3_active.selection.strategies import SelectionRule, SelectionState, check_budget, iterations_in_budget
 from sb3_active.storage import (
     atomic_write,
     atomic_write_bytes,
     atomic_write_json,
     check_zip_file,
+    disk_full,
+    json_schema_problem,
     read_json_file,
     temp_path,
     to_jsonable,
@@ -72,6 +74,7 @@ __all__ = [
     "RUN_VERSION",
     "ActiveSelectionManager",
     "RunDirError",
+    "manifest_files",
     "read_state",
     "restore_lineages",
     "run_progress",
@@ -80,6 +83,8 @@ __all__ = [
 RUN_FORMAT = "sb3-active/run"
 RUN_VERSION = 1
 _JOURNAL_WIDTH = 1024  # bytes of an inflight.json record
+#: the numeric keys of every history record (what resume, the TensorBoard catch-up and the report read)
+HISTORY_NUMBERS = ("lineage", "iteration", "value", "train_transitions", "eval_transitions", "transitions_spent")
 #: members every SB3 model zip holds
 SB3_ZIP = ("data", "policy.pth")
 
@@ -190,6 +195,12 @@ class ActiveSelectionManager:
         self.complete = False
         self._journal: dict[str, Any] | None = None
         self._journal_fd: int | None = None
+        #: a finished iteration whose files found no space, kept in memory until :meth:`_persist` saves it
+        self._pending: dict[str, Any] | None = None
+        #: an iteration is spending transitions (its journal is open and not yet committed)
+        self._spending = False
+        #: the iteration in progress as state.json records it (a copy of inflight.json's plan, without the count)
+        self.inflight: dict[str, Any] | None = None
         self._journal_time = 0.0
         #: an iteration was interrupted in this process: the in-memory lineage is half-trained
         self.interrupted = False
@@ -311,6 +322,8 @@ class ActiveSelectionManager:
             selection_callback.on_run_start(self)
         bar = self._progress_bar() if progress_bar else None
         try:
+            if self._pending is not None:  # a finished iteration whose save found no space: saved first
+                self._persist()
             state, rule, ledger = self.state, self.rule, self.ledger
             for i in self._pending_pretrained():  # evaluate_pretrained: every π⁰ first, in index order, charged
                 if self.complete or not ledger.can_afford(self.eval_cost):
@@ -340,15 +353,36 @@ class ActiveSelectionManager:
                 selection_callback.on_run_end(self)
 
     def _guarded_iteration(self, i: int, info: dict[str, Any], cost: int, t_select: float, fine_tunes: bool) -> None:
-        """:meth:`_iteration`, marking the run interrupted if it raises (or is killed by a signal)."""
+        """:meth:`_iteration`, marking the run interrupted if it raises (or is killed by a signal).
+
+        Not interrupted: a failure before anything was spent (the journal could not be written), or a
+        finished iteration whose files found no space (:meth:`_persist`: it is kept in memory, and the
+        next ``run`` saves it first).
+        """
         try:
             self._iteration(i, info, cost, t_select, fine_tunes)
-        except BaseException:
+        except BaseException as exc:
+            if self._pending is not None or not self._spending:
+                raise
             # the in-memory lineage may be half fine-tuned: only a reload from disk is safe now;
             # inflight.json stays (with the exact count) unless the iteration was committed
             self.interrupted = True
-            if self._journal is not None:
-                self._journal_close(keep_file=True)
+            self._spending = False
+            journal = self._journal
+            if journal is not None:
+                try:
+                    self._journal_close(keep_file=True)
+                except OSError:
+                    pass
+            if disk_full(exc) and not isinstance(exc, SB3ActiveError):  # e.g. a logger writing its events
+                spent = "?" if journal is None else journal["spent"]
+                raise DiskFullError(
+                    f"no space left on a device while iteration {journal and journal['iteration']} of lineage "
+                    f"'{self.names[i]}' ran ({type(exc).__name__}: {str(exc)[:200]}). Fix: free space (the run dir "
+                    f"'{self.run_dir}', its TensorBoard folder, the callbacks' save paths), then resume it "
+                    f"(ActiveO2O.load, or the same command again): the {spent} transitions that iteration took "
+                    "are charged as lost."
+                ) from None
             raise
 
     def _iteration(self, i: int, info: dict[str, Any], cost: int, t_select: float, fine_tunes: bool) -> None:
@@ -358,7 +392,13 @@ class ActiveSelectionManager:
         lineage = self.lineages[i]
         iteration = lineage.iteration + 1 if fine_tunes else 0
         spent_before = ledger.spent
-        self._journal_open(i, iteration, cost)
+        try:
+            self._journal_open(i, iteration, cost)
+        except BaseException:  # nothing spent yet: leave no journal, and the run as it was
+            self.inflight = None
+            self._journal_close()
+            raise
+        self._spending = True
         t0 = time.perf_counter()
         train = lineage.fine_tune(self.train_steps, ledger, self.lineage_callbacks[i]) if fine_tunes else 0
         t1 = time.perf_counter()
@@ -394,16 +434,6 @@ class ActiveSelectionManager:
             "best_iteration": int(best[2]),
         }
         assert ledger.spent - spent_before == train + evaluation.transitions
-        t3 = time.perf_counter()
-        if fine_tunes:
-            self.manifests[i] = lineage.save(self._lineage_dir(i))
-        if (best[1], best[2]) == (i, iteration):  # found just now: save it before the commit names it
-            self._snapshot_best(i, iteration, float(best[0]))
-        if self.keep_policies and fine_tunes:
-            _link_or_copy(
-                self._model_file(i, iteration),
-                self.run_dir / "policies" / lineage.dirname / f"it{iteration}.zip",
-            )
         record["timing"] = {
             "select_s": t_select,
             "train_s": t1 - t0 - journal_time,
@@ -412,8 +442,53 @@ class ActiveSelectionManager:
             "persist_s": 0.0,
             "log_s": 0.0,
         }
-        self.history.append(record)
-        self._commit()
+        self._pending = {"lineage": i, "iteration": iteration, "fine_tunes": fine_tunes, "record": record}
+        self._persist()
+
+    def _persist(self) -> None:
+        """Save the finished iteration in :attr:`_pending` (lineage files, best policy, commit), then report it.
+
+        A write that finds no space (``DiskFullError``) keeps it pending, in memory, with its journal marked
+        exact: the next :meth:`run` in this process saves it first, so nothing is lost; a process that ends
+        first leaves the journal, and resume charges the iteration's transitions as lost (they are).
+        """
+        pending = self._pending
+        assert pending is not None and self.state is not None and self.ledger is not None
+        i, iteration, fine_tunes, record = pending["lineage"], pending["iteration"], pending["fine_tunes"], pending["record"]
+        lineage, ledger, best = self.lineages[i], self.ledger, self.state.best
+        assert best is not None
+        t3 = time.perf_counter()
+        try:
+            if fine_tunes:
+                self.manifests[i] = lineage.save(self._lineage_dir(i))
+            if (best[1], best[2]) == (i, iteration):  # found just now: save it before the commit names it
+                self._snapshot_best(i, iteration, float(best[0]))
+            if self.keep_policies and fine_tunes:
+                _link_or_copy(
+                    self._model_file(i, iteration),
+                    self.run_dir / "policies" / lineage.dirname / f"it{iteration}.zip",
+                )
+            self.history.append(record)
+            inflight, self.inflight = self.inflight, None
+            try:
+                self._commit()
+            except BaseException:
+                self.history.pop()  # not committed: the next try appends it again
+                self.inflight = inflight
+                raise
+        except BaseException as exc:
+            if not disk_full(exc):
+                self._pending = None  # any other failure: the run is interrupted (see _guarded_iteration)
+                raise
+            self._journal_mark_exact()
+            raise DiskFullError(
+                f"{exc} The iteration that just finished (iteration {iteration} of lineage '{lineage.name}', "
+                f"{record['train_transitions'] + record['eval_transitions']} transitions) is kept in memory: free "
+                "space, then call learn() again on this object and it is saved first, nothing lost; if this process "
+                "ends before, resuming charges those transitions as lost (its result could not be saved)."
+            ) from None
+        self._pending = None
+        self._spending = False
         self._journal_close()
         t4 = time.perf_counter()
         record["timing"]["persist_s"] = t4 - t3
@@ -439,9 +514,14 @@ class ActiveSelectionManager:
             len(self.lineages), n_iterations, float(self.pseudo_value), seed=self.seed
         )
         self.ledger = BudgetLedger(budget, len(self.lineages), self.names)
-        for i, lineage in enumerate(self.lineages):
-            self.manifests[i] = lineage.save(self._lineage_dir(i))
-        self._commit()
+        try:
+            for i, lineage in enumerate(self.lineages):
+                self.manifests[i] = lineage.save(self._lineage_dir(i))
+            self._commit()
+        except BaseException:  # not started (e.g. no space left): the next learn() starts it again
+            self.state = self.ledger = None
+            self.manifests = [None] * len(self.lineages)
+            raise
 
     def _measured_pseudo_value(self) -> float:
         """v_R measured on lineage 0's eval env, once per run dir: ``pseudo_value.json`` keeps it (and the
@@ -449,7 +529,7 @@ class ActiveSelectionManager:
         path = self.run_dir / "pseudo_value.json"
         wanted = {"episodes": self.pseudo_value_episodes, "seed": self.seed, "eval_env_spec": self.config.get("eval_env_spec")}
         if path.is_file():
-            record = read_json_file(path, "the measured v_R", "delete it to measure v_R again.")
+            record = read_json_file(path, "the measured v_R", "delete it to measure v_R again.", numbers=("value",))
             if isinstance(record, dict) and all(record.get(k) == v for k, v in wanted.items()):
                 return float(record["value"])
         record = pseudo_value_record(self.lineages[0].eval_env_factory, self.pseudo_value_episodes, self.seed)
@@ -461,11 +541,27 @@ class ActiveSelectionManager:
         saved = read_state(self.run_dir)
         self._load_state(saved)
         journal_file = self.run_dir / "inflight.json"
+        marker = self.inflight if isinstance(self.inflight, dict) else None
+        journal: dict[str, Any] | None = None
         if journal_file.exists():
-            journal = self._read_journal(journal_file)
+            journal = self._read_journal(journal_file, marker)
+        elif marker is not None and marker.get("base_commit") == self.commits:
+            # inflight.json is gone (deleted, lost with a disk) but state.json says an iteration started: its
+            # count is unknown, so the whole planned cost is charged (at most that many were taken)
+            journal = {**marker, "spent": None}
+        self.inflight = None
+        if journal is not None:
             if journal.get("base_commit") == self.commits:  # not yet accounted for
                 assert self.ledger is not None and self.state is not None
-                if journal.get("exact"):
+                if not 0 <= int(journal["lineage"]) < len(self.lineages):
+                    raise RunDirError(
+                        f"'{journal_file}' (the journal of the iteration a crash interrupted) names lineage "
+                        f"{journal['lineage']!r} of {len(self.lineages)}: it was edited. Fix: restore it, or delete it "
+                        "to charge the whole planned iteration as lost."
+                    )
+                if journal["spent"] is None:
+                    lost = int(journal["planned"])
+                elif journal.get("exact"):
                     lost = int(journal["spent"])
                 else:  # killed: up to journal_every - 1 transitions after the last journal mark, plus the one in flight
                     lost = min(int(journal["planned"]), int(journal["spent"]) + self.journal_every)
@@ -474,7 +570,7 @@ class ActiveSelectionManager:
                     "lineage": int(journal["lineage"]),
                     "name": journal["name"],
                     "iteration": int(journal["iteration"]),
-                    "spent_logged": int(journal["spent"]),
+                    "spent_logged": None if journal["spent"] is None else int(journal["spent"]),
                     "lost": lost,
                     "charged": bool(charge_lost),
                     "after_step": len(self.history),
@@ -489,21 +585,36 @@ class ActiveSelectionManager:
                         self.state.n_iterations = min(self.state.n_iterations, affordable)
                 self.interruptions.append(entry)
                 self._commit()
-            journal_file.unlink()
+            journal_file.unlink(missing_ok=True)
 
-    @staticmethod
-    def _read_journal(path: Path) -> dict[str, Any]:
+    def _read_journal(self, path: Path, marker: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """``inflight.json``, or one clear error saying exactly what deleting it does (``marker``: state.json's
+        record of the iteration in progress, which then charges its whole planned cost)."""
         try:
             journal = json.loads(path.read_bytes().decode().strip())
             for key in ("base_commit", "lineage", "name", "iteration", "planned", "spent"):
                 journal[key]
+            for key in ("base_commit", "lineage", "iteration", "planned", "spent"):
+                int(journal[key])
             return journal
         except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise RunDirError(
+            problem = (
                 f"'{path}' (the journal of the iteration a crash interrupted) cannot be read ({type(exc).__name__}: "
-                f"{str(exc)[:200]}), so the transitions that iteration took are unknown. Fix: delete it to resume "
-                "without charging them (the ledger will then under-count by at most one iteration), or restore it."
-            ) from None
+                f"{str(exc)[:200]}), so the transitions that iteration took are unknown."
+            )
+        if marker is not None and marker.get("base_commit") == self.commits:
+            fix = (
+                f"delete it to resume: state.json records that iteration {marker.get('iteration')} of lineage "
+                f"'{marker.get('name')}' started, so its whole planned cost ({marker.get('planned')} transitions, "
+                "at most that many were taken) is then charged to the budget as lost. Or restore the file."
+            )
+        else:  # the iteration was committed (or a run dir written before state.json kept the plan)
+            fix = (
+                "delete it to resume; state.json holds no iteration in progress, so nothing more is charged "
+                "(the iteration it journaled was committed, or the run dir predates that record and its "
+                "transitions, at most one iteration's, go uncharged). Or restore the file."
+            )
+        raise RunDirError(f"{problem} Fix: {fix}") from None
 
     def _state_dict(self) -> dict[str, Any]:
         assert self.state is not None and self.ledger is not None
@@ -519,6 +630,7 @@ class ActiveSelectionManager:
             "best": self.best_record,
             "lineages": self.manifests,
             "interruptions": self.interruptions,
+            "inflight": self.inflight,
         }
 
     def _load_state(self, saved: Mapping[str, Any]) -> None:
@@ -537,11 +649,41 @@ class ActiveSelectionManager:
             self.best_record = saved["best"]
             self.manifests = list(saved["lineages"])
             self.interruptions = list(saved["interruptions"])
+            self.inflight = saved.get("inflight")  # absent in run dirs written before it was kept
         except (KeyError, TypeError, ValueError) as exc:
             raise RunDirError(
                 f"'{self.run_dir / 'state.json'}' is incomplete or edited ({type(exc).__name__}: {exc}). "
                 "Fix: restore it from a backup, or start a new run_dir."
             ) from None
+        self._check_loaded_state()
+
+    def _check_loaded_state(self) -> None:
+        """Refuse an edited ``state.json`` whose history or best record the run would index or open."""
+        where = f"'{self.run_dir / 'state.json'}' (the run's commit point)"
+        fix = "Fix: restore it from a backup, or start a new run_dir."
+        for n, record in enumerate(self.history):
+            problem = json_schema_problem(record, numbers=HISTORY_NUMBERS)
+            if problem is None and not 0 <= int(record["lineage"]) < len(self.lineages):
+                problem = f"names lineage {record['lineage']!r} of {len(self.lineages)}"
+            if problem is not None:
+                raise RunDirError(f"{where}: history record {n} {problem}. {fix}")
+        best = self.best_record
+        if best is not None:
+            problem = json_schema_problem(best, ("file",), ("lineage", "iteration", "value"))
+            if problem is None and not (
+                isinstance(best["lineage"], int) and 0 <= best["lineage"] < len(self.lineages)
+                and isinstance(best["iteration"], int) and best["iteration"] >= 0
+            ):
+                problem = "names no lineage and iteration of this run"
+            if problem is None:  # the best policy is loaded (unpickled): only the file the run writes for it
+                expected = self._best_name(best["lineage"], best["iteration"])
+                if best["file"] != expected:
+                    problem = (
+                        f"names {str(best['file'])[:120]!r} as the best policy's file; the run writes {expected!r} "
+                        "(in best/) and opens no other"
+                    )
+            if problem is not None:
+                raise RunDirError(f"{where}: the best-policy record {problem}. {fix}")
 
     # ---------------------------------------------------------------------------------- persistence
     def _lineage_dir(self, i: int) -> Path:
@@ -553,8 +695,11 @@ class ActiveSelectionManager:
     def _commit(self) -> None:
         """Make everything written so far the run's state (``state.json``), then drop stale files."""
         self.commits += 1
-        state = self._state_dict()
-        atomic_write_json(self.run_dir / "state.json", state)
+        try:
+            atomic_write_json(self.run_dir / "state.json", self._state_dict())
+        except BaseException:
+            self.commits -= 1  # not committed: the journal still names this commit as its base
+            raise
         atomic_write_json(self.run_dir / "history.json", self.history)
         self._drop_stale_files()
 
@@ -581,8 +726,12 @@ class ActiveSelectionManager:
                 if stale:
                     path.unlink()
 
+    def _best_name(self, i: int, iteration: int) -> str:
+        """The file name (in ``best/``) of π^iteration of lineage ``i`` as the best policy."""
+        return f"{self.lineages[i].dirname}_it{iteration}.zip"
+
     def _snapshot_best(self, i: int, iteration: int, value: float) -> None:
-        name = f"{self.lineages[i].dirname}_it{iteration}.zip"
+        name = self._best_name(i, iteration)
         _link_or_copy(self._model_file(i, iteration), self.run_dir / "best" / name)
         self.best_record = {
             "value": value,
@@ -590,7 +739,8 @@ class ActiveSelectionManager:
             "name": self.lineages[i].name,
             "iteration": iteration,
             "file": name,
-            "path": str(self.run_dir / "best" / name),
+            # relative to the run dir, as every path a run dir stores: a moved run dir stays whole
+            "path": f"best/{name}",
             "transitions_spent": None if self.ledger is None else self.ledger.spent,
         }
 
@@ -608,6 +758,10 @@ class ActiveSelectionManager:
         }
         path = atomic_write_bytes(self.run_dir / "inflight.json", self._journal_record())
         self._journal_fd = os.open(path, os.O_WRONLY)
+        # state.json records the plan too (not a commit), before anything is spent: if inflight.json is lost
+        # or deleted, resume still knows an iteration started and charges its whole planned cost
+        self.inflight = {k: self._journal[k] for k in ("base_commit", "lineage", "name", "iteration", "planned")}
+        atomic_write_json(self.run_dir / "state.json", self._state_dict())
         self.ledger.listeners.append(self._journal_listener)
 
     def _journal_record(self) -> bytes:
@@ -627,6 +781,16 @@ class ActiveSelectionManager:
             t0 = time.perf_counter()
             os.pwrite(self._journal_fd, self._journal_record(), 0)
             self._journal_time += time.perf_counter() - t0
+
+    def _journal_mark_exact(self) -> None:
+        """Write the journal's exact count in place (no new space needed), for a resume after this process."""
+        if self._journal_fd is None or self._journal is None:
+            return
+        self._journal["exact"] = True
+        try:
+            os.pwrite(self._journal_fd, self._journal_record(), 0)
+        except OSError:
+            pass
 
     def _journal_close(self, keep_file: bool = False) -> None:
         assert self.ledger is not None
@@ -712,6 +876,56 @@ class ActiveSelectionManager:
             lineage.close()
 
 
+_STATE_FIX = "restore state.json from a backup, or start a new run_dir."
+
+
+def manifest_files(index: int, manifest: Any, name: str | None = None) -> dict[str, str]:
+    """The lineage folder and file names a committed manifest may name: exactly those a run writes.
+
+    ``state.json`` is plain JSON, yet it names the files resume loads, and two of them are unpickled (the
+    model zip's ``cloudpickle`` entries, a ``pickle``-mode replay buffer). So no name is taken from it as
+    given: the folder must be the lineage's own (``lineages/<safe name>``), and each file the one
+    :meth:`Lineage.save` writes for the manifest's iteration in that folder (no other name, no ``..``, no
+    absolute path). The buffer's mode is cross-checked against the model's buffer in ``Lineage.restore``.
+
+    :param name: the lineage's name in ``config.json`` (the manifest must carry the same)
+    :raises RunDirError: a manifest naming anything else (an edited ``state.json``)
+    """
+    where = f"'state.json' (the run's commit point): the manifest of lineage {index}"
+    if not isinstance(manifest, dict):
+        raise RunDirError(f"{where} is not an object ({str(manifest)[:80]!r}). Fix: {_STATE_FIX}")
+    for key in ("name", "dirname", "iteration", "model", "rng", "buffer", "buffer_mode", "num_timesteps"):
+        if key not in manifest:
+            raise RunDirError(f"{where} has no key {key!r}. Fix: {_STATE_FIX}")
+    t = manifest["iteration"]
+    if isinstance(t, bool) or not isinstance(t, int) or t < 0:
+        raise RunDirError(f"{where} has iteration {str(t)[:40]!r}, not an integer >= 0. Fix: {_STATE_FIX}")
+    if not isinstance(manifest["name"], str) or (name is not None and manifest["name"] != name):
+        raise RunDirError(
+            f"{where} names lineage {str(manifest['name'])[:60]!r}, but config.json names it {name!r}. "
+            f"Fix: {_STATE_FIX}"
+        )
+    mode = manifest["buffer_mode"]
+    if mode not in ("rows", "pickle"):
+        raise RunDirError(
+            f"{where} has buffer_mode {str(mode)[:40]!r} (a run writes 'rows' or 'pickle'). Fix: {_STATE_FIX}"
+        )
+    expected = {
+        "dirname": safe_dirname(index, manifest["name"]),
+        "model": f"model_it{t}.zip",
+        "rng": f"rng_it{t}.json",
+        "buffer": f"buffer_it{t}.{'npz' if mode == 'rows' else 'pkl'}",
+    }
+    for key, value in expected.items():
+        if manifest[key] != value:
+            raise RunDirError(
+                f"{where} names {str(manifest[key])[:120]!r} as its {key}; a run writes {value!r} there (inside "
+                f"lineages/{expected['dirname']}/), and resume opens no other file, since loading one may unpickle "
+                f"its content. Fix: {_STATE_FIX}"
+            )
+    return expected
+
+
 def restore_lineages(
     run_dir: Path,
     manifests: Sequence[Mapping[str, Any]],
@@ -722,8 +936,21 @@ def restore_lineages(
     seed: int,
     offline_data: Sequence[Any],
     log_interval: int = 4,
+    names: Sequence[str] | None = None,
 ) -> list[Lineage]:
-    """Rebuild every lineage from the manifests of a committed ``state.json``."""
+    """Rebuild every lineage from the manifests of a committed ``state.json`` (their file names checked by
+    :func:`manifest_files` first: nothing a manifest names outside the lineage's own files is opened).
+
+    :param names: the lineage names of ``config.json`` (checked against the manifests)
+    """
+    if not isinstance(manifests, list) or len(manifests) != len(classes):
+        raise RunDirError(
+            f"'{run_dir / 'state.json'}' (the run's commit point) holds "
+            f"{len(manifests) if isinstance(manifests, list) else 'no list of'} lineage manifests for the "
+            f"{len(classes)} lineages of config.json. Fix: {_STATE_FIX}"
+        )
+    for i, manifest in enumerate(manifests):
+        manifest_files(i, manifest, None if names is None else names[i])
     lineages = []
     for i, (manifest, cls_path) in enumerate(zip(manifests, classes)):
         folder = run_dir / "lineages" / manifest["dirname"]
