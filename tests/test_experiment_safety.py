@@ -269,3 +269,80 @@ def test_active_o2o_refuses_to_resume_on_rewritten_offline_data(tiny_experiment,
     rewritten = dataclasses.replace(data, rewards=data.rewards * 2.0)
     with pytest.raises(RunDirError, match="lineage 'td3bc' .*data given now differs .*content hash differs"):
         ActiveO2O.load(online, offline_data=rewritten)
+
+
+# ----------------------------------------------- 9. corrupt run-dir JSON: one line naming the file (issue 21)
+def _edit_json(path: Path, edit) -> None:
+    import json
+
+    record = json.loads(path.read_text())
+    edit(record)
+    path.write_text(json.dumps(record))
+
+
+def _drop_summary(record):
+    del record["summary"]
+
+
+def _bad_history_value(record):
+    record["history"][0]["value"] = "high"
+
+
+@pytest.mark.parametrize(
+    "name, damage",
+    [
+        ("experiment.json", b"\xff\xfe garbled"),
+        ("experiment.json", b'{"version": 1, "config_fi'),
+        ("candidates/td3bc/candidate.json", b"\x00\x81"),
+        ("candidates/td3bc/candidate.json", _drop_summary),
+        ("online/state.json", b'{"format": "sb3-active/run", "hist'),
+        ("online/state.json", _bad_history_value),
+    ],
+)
+def test_report_on_a_corrupt_run_dir_file_is_one_line_naming_it(tiny_experiment, tmp_path, capsys, name, damage):
+    from sb3_active.experiments.cli import main
+
+    _, root = tiny_experiment
+    seed_dir = tmp_path / "seed_0"
+    shutil.copytree(root / "tiny" / "seed_0", seed_dir)
+    path = seed_dir / name
+    if callable(damage):
+        _edit_json(path, damage)
+    else:
+        path.write_bytes(damage)
+    code = main(["report", str(seed_dir)])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err, err
+    (line,) = err.strip().splitlines()
+    assert f"'{path}'" in line and "Fix:" in line, line
+
+
+@pytest.mark.parametrize("name", ["online_settings.json", "online/state.json"])
+def test_select_on_a_corrupt_run_dir_file_is_one_clear_error(tiny_experiment, tmp_path, name):
+    from sb3_active.errors import SB3ActiveError
+
+    config, root = tiny_experiment
+    copy_root = tmp_path / "runs"
+    shutil.copytree(root / "tiny" / "seed_0", copy_root / "tiny" / "seed_0")
+    for lock in (copy_root / "tiny" / "seed_0").rglob(".lock"):
+        lock.unlink()
+    path = copy_root / "tiny" / "seed_0" / name
+    path.write_bytes(b"\xff{ garbled")
+    with pytest.raises(SB3ActiveError) as info:
+        run_experiment(config, root=copy_root, seeds=[0], workers=0, stages=("select",), progress_bar=False)
+    assert f"'{path}'" in str(info.value) and "Fix:" in str(info.value)
+
+
+def test_active_o2o_load_accepts_the_seed_folder_the_cli_prints(tiny_experiment, tmp_path):
+    from sb3_active import ActiveO2O
+
+    _, root = tiny_experiment
+    seed_dir = tmp_path / "seed_0"
+    shutil.copytree(root / "tiny" / "seed_0", seed_dir)
+    for lock in seed_dir.rglob(".lock"):
+        lock.unlink()
+    selector = ActiveO2O.load(seed_dir)
+    try:
+        assert selector.run_dir == seed_dir / "online" and len(selector.history) == 5
+    finally:
+        selector.close()
