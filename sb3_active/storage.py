@@ -66,8 +66,11 @@ _NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
 
 
 def disk_full(exc: BaseException) -> bool:
-    """Whether ``exc`` is a write refused for want of space (``ENOSPC``, ``EDQUOT``)."""
-    return isinstance(exc, OSError) and exc.errno in _NO_SPACE
+    """Whether ``exc`` is a write refused for want of space (``ENOSPC``, ``EDQUOT``; HDF5, through h5py,
+    names the errno only in its message)."""
+    if not isinstance(exc, OSError):
+        return False
+    return exc.errno in _NO_SPACE or "No space left on device" in str(exc) or "errno = 28," in str(exc)
 
 
 def disk_full_error(path: str | os.PathLike[str], exc: OSError | None = None) -> Exception:

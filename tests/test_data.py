@@ -325,9 +325,18 @@ def test_train_behavior_then_collect_from_it(tmp_path) -> None:
     assert "SAC checkpoint medium.zip" in load_dataset("test/pendulum/trained-v0").metadata["behavior_policy"]
 
 
+def _swing_up(obs: np.ndarray) -> np.ndarray:
+    """Pendulum: pump energy, then balance upright (about -120 per 100 steps; random: about -580)."""
+    theta, velocity = np.arctan2(obs[1], obs[0]), obs[2]
+    if np.cos(theta) > 0.8:
+        return np.clip([-10.0 * theta - 2.0 * velocity], -2.0, 2.0).astype(np.float32)
+    energy = 0.5 * velocity**2 + 10.0 * np.cos(theta)
+    return np.array([2.0 if velocity * (10.0 - energy) >= 0 else -2.0], dtype=np.float32)
+
+
 def test_collect_sets_ref_max_score_so_minari_normalizes(tmp_path) -> None:
     dataset_id = "test/pendulum/refmax-v0"
-    collect("Pendulum-v1", "random", 300, dataset_id, seed=1, max_episode_steps=100, overwrite=True,
+    collect("Pendulum-v1", _swing_up, 300, dataset_id, seed=1, max_episode_steps=100, overwrite=True,
             author="Ada", author_email="ada@example.org", code_permalink="https://example.org/code")
     raw = minari.load_dataset(dataset_id)
     data = load_dataset(dataset_id)
@@ -335,6 +344,8 @@ def test_collect_sets_ref_max_score_so_minari_normalizes(tmp_path) -> None:
     # default: the behaviour policy's mean return, said so; Minari's own metadata keys and helper
     assert meta["ref_max_score"] == pytest.approx(meta["behavior_mean_return"])
     assert meta["ref_max_score_source"].startswith("behaviour policy")
+    # ref_min_score: the random policy on the dataset's own eval env (its 100-step episodes)
+    assert meta["ref_min_score"] == random_policy_value(gym.make("Pendulum-v1", max_episode_steps=100).spec)
     assert meta["num_episodes_average_score"] == 10
     raw_meta = raw.storage.metadata
     assert raw_meta["author"] in ("Ada", {"Ada"}, ["Ada"]) and "ada@example.org" in str(raw_meta["author_email"])
@@ -346,6 +357,8 @@ def test_collect_sets_ref_max_score_so_minari_normalizes(tmp_path) -> None:
     collect("Pendulum-v1", "random", 300, dataset_id, seed=1, max_episode_steps=100, overwrite=True,
             ref_max_score=-150.0)
     assert load_dataset(dataset_id).metadata["ref_max_score"] == -150.0
+    with pytest.raises(DatasetError, match=r"ref_max_score=-5000.0 is not above ref_min_score=.*Nothing was collected"):
+        collect("Pendulum-v1", "random", 300, dataset_id, overwrite=True, ref_max_score=-5000.0)
     with pytest.raises(ValueError, match="not both"):
         collect("Pendulum-v1", "random", 300, dataset_id, overwrite=True, ref_max_score=1.0, expert_policy="random")
 
@@ -358,10 +371,12 @@ def test_collect_expert_policy_is_measured_by_minari() -> None:
         calls.append(obs.shape)
         return np.zeros(2, dtype=np.float32)
 
-    collect("PointMaze_UMazeDense-v3", "random", 50, dataset_id, seed=0, overwrite=True, expert_policy=expert,
-            ref_episodes=2)
+    with pytest.warns(UserWarning, match="no ref_max_score"):  # a zero action is worse than random here
+        collect("PointMaze_UMazeDense-v3", "random", 50, dataset_id, seed=0, overwrite=True, expert_policy=expert,
+                ref_episodes=2)
     meta = load_dataset(dataset_id).metadata
-    assert meta["num_episodes_average_score"] == 2 and meta["ref_max_score_source"].startswith("expert policy")
+    assert meta["num_episodes_average_score"] == 2 and meta["ref_max_score_source"].startswith("none: expert policy")
+    assert meta["ref_max_score"] is None and meta["expert_mean_return"] < meta["ref_min_score"]
     assert calls and set(calls) == {(8,)}  # Minari rolled it out on raw Dict observations, flattened for it
     assert len(calls) == 2 * 300  # two full episodes of the 300-step time limit (a zero action never succeeds)
 
@@ -375,4 +390,56 @@ def test_download_without_the_remote_extra_names_the_install(tmp_path, monkeypat
         pytest.skip("the remote extra is installed: a download would go to the network")
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
     with pytest.raises(DatasetError, match=r"pip install 'sb3-active\[remote\]'"):
+        load_dataset("mujoco/hopper/medium-v0", download=True)
+
+
+def test_reference_scores_are_ordered_or_the_max_is_left_out_saying_why() -> None:
+    dataset_id = "test/pendulum/spinning-v0"  # constant full torque: spinning costs more than random actions
+    with pytest.warns(UserWarning, match="no ref_max_score"):
+        collect("Pendulum-v1", lambda obs: np.array([2.0], dtype=np.float32), 400, dataset_id, seed=0)
+    meta = load_dataset(dataset_id).metadata
+    assert meta["behavior_mean_return"] < meta["ref_min_score"] == random_policy_value("Pendulum-v1")
+    assert meta.get("ref_max_score") is None and meta["ref_max_score_source"].startswith("none: the behaviour policy")
+
+
+def test_a_full_disk_while_collecting_leaves_no_dataset_and_the_next_collect_works(monkeypatch) -> None:
+    import errno
+
+    import h5py
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    from sb3_active.data.collection import STAGING
+    from sb3_active.errors import DiskFullError, SB3ActiveError
+
+    dataset_id = "test/pendulum/full-disk-v0"
+    real = h5py.Group.create_dataset
+
+    def full(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", full)
+    with pytest.raises(DiskFullError, match=r"no space left on the device of .*Fix: free space") as info:
+        collect("Pendulum-v1", "random", 100, dataset_id, seed=0)
+    assert isinstance(info.value, SB3ActiveError)
+    root = get_dataset_path()
+    assert not (root / dataset_id).exists() and not any((root / STAGING).glob("*"))
+    monkeypatch.setattr(h5py.Group, "create_dataset", real)  # space freed: nothing blocks the id
+    collect("Pendulum-v1", "random", 100, dataset_id, seed=0)
+    assert load_dataset(dataset_id).n_transitions == 100
+    assert dataset_id in minari.list_local_datasets() and not any((root / STAGING).glob("*"))
+
+
+def test_a_failed_download_is_one_dataset_error_naming_the_dataset(tmp_path, monkeypatch) -> None:
+    from minari.storage import hosting
+
+    class ConnectError(Exception):  # what httpx raises without a network
+        pass
+
+    def offline(dataset_id, *args, **kwargs):
+        raise ConnectError("[Errno -3] Temporary failure in name resolution")
+
+    monkeypatch.setattr(hosting, "download_dataset", offline)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    with pytest.raises(DatasetError, match=r"'mujoco/hopper/medium-v0' could not be downloaded \(ConnectError: .*Fix: "
+                                           r"check the network"):
         load_dataset("mujoco/hopper/medium-v0", download=True)

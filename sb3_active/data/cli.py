@@ -124,7 +124,7 @@ def _collect(args: argparse.Namespace) -> int:
         f"wrote {dataset_id}: {data.n_transitions} transitions, {data.n_episodes} episodes, "
         f"behaviour mean return {meta['behavior_mean_return']:.1f}, "
         f"random-policy return (ref_min_score) {meta['ref_min_score']:.1f}, "
-        f"ref_max_score {meta['ref_max_score']:.1f} ({meta['ref_max_score_source']})"
+        f"ref_max_score {_fmt(meta.get('ref_max_score'))} ({meta['ref_max_score_source']})"
     )
     return 0
 

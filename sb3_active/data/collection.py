@@ -10,6 +10,9 @@ result is an ordinary local Minari dataset: ``minari.load_dataset`` and
 from __future__ import annotations
 
 import os
+import shutil
+import uuid
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -141,6 +144,54 @@ def dataset_exists(dataset_id: str) -> bool:
     return (get_dataset_path(dataset_id) / "data" / "metadata.json").is_file()
 
 
+#: the hidden folder under the Minari root where a dataset is written before it is moved into place
+#: (Minari skips hidden folders when it lists datasets)
+STAGING = ".sb3-active-staging"
+
+
+def _remove_stale_staging(root: Path) -> None:
+    """Delete the staging folders of collections whose process is gone (killed, or a crash in HDF5)."""
+    from sb3_active.locking import pid_alive
+
+    staging = root / STAGING
+    if not staging.is_dir():
+        return
+    for folder in staging.iterdir():
+        pid = folder.name.split("-", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not pid_alive(int(pid), zombie_alive=False):
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def _install(staged_root: Path, dataset_id: str, root: Path, overwrite: bool) -> None:
+    """Move the complete dataset ``dataset_id`` from ``staged_root`` into the Minari ``root`` (one rename),
+    creating its namespace folders (with Minari's namespace metadata) where they are missing."""
+    from minari.dataset.minari_dataset import parse_dataset_id
+
+    namespace = parse_dataset_id(dataset_id)[0]
+    if namespace is not None:
+        parts = namespace.split("/")
+        for k in range(1, len(parts) + 1):
+            level = "/".join(parts[:k])
+            if not (root / level).is_dir():
+                (root / level).mkdir(parents=True, exist_ok=True)
+                for meta in (staged_root / level).glob("*.json"):
+                    shutil.copyfile(meta, root / level / meta.name)
+    final = root / dataset_id
+    old = None
+    if final.exists() and overwrite:
+        old = final.with_name(f".{final.name}.old-{os.getpid()}")
+        os.rename(final, old)
+    try:
+        os.rename(staged_root / dataset_id, final)
+    except OSError as exc:
+        raise DatasetError(
+            f"Dataset '{dataset_id}' was created at {final} by another process while this one collected it "
+            f"({exc.strerror}). Fix: use it as it is, or collect again with overwrite=True (CLI: --overwrite)."
+        ) from None
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
 def collect(
     env_id: str,
     policy: PolicySpec = "random",
@@ -181,13 +232,23 @@ def collect(
     :param author_email: author e-mail for Minari's metadata (Minari warns when it is missing)
     :param code_permalink: link to the code that made the dataset (Minari warns when it is missing)
     :param ref_max_score: Minari's ``ref_max_score`` (the return that normalizes to 1, D4RL's expert
-        score); exclusive with ``expert_policy``
+        score); exclusive with ``expert_policy``; it must be above ``ref_min_score``
     :param expert_policy: a policy like ``policy`` (an SB3 checkpoint or a callable) whose mean return
         over ``ref_episodes`` episodes Minari measures as ``ref_max_score``, as Minari's own
-        ``create_dataset_from_buffers(expert_policy=...)`` does. With neither, ``ref_max_score`` is
-        the behaviour policy's mean return in the data (recorded as ``ref_max_score_source``), so
-        ``minari.get_normalized_score`` always works; pass the expert of the env for D4RL-style scores.
+        ``create_dataset_from_buffers(expert_policy=...)`` does (one not above ``ref_min_score`` gives
+        ``ref_max_score = None``, a warning, and its return as ``expert_mean_return``).
+        With neither, ``ref_max_score`` is the behaviour policy's mean return in the data (recorded as
+        ``ref_max_score_source``) when that is above ``ref_min_score``; a behaviour policy no better than
+        random (``policy="random"``) gives no ``ref_max_score`` (a warning, and ``ref_max_score_source``
+        says why), since a normalized score needs ``ref_min_score < ref_max_score``. Pass the expert of the
+        env for D4RL-style scores.
     :return: the dataset id
+
+    ``ref_min_score`` is the mean return of a uniformly random policy over ``ref_episodes`` episodes
+    (fixed seeds) on the dataset's evaluation env (``eval_env_id``, else the collection env with its
+    ``max_episode_steps``). The dataset is written under a hidden staging folder of the Minari root and
+    moved into place in one rename once complete, so a run that dies (or finds the disk full) leaves no
+    half-written dataset at its id.
     """
     import minari
     from minari import create_dataset_from_buffers as _create
@@ -210,19 +271,31 @@ def collect(
             f"'{dataset_id}' is not a valid Minari dataset id ({exc}). "
             "Fix: use '<namespace>/<env>/<level>-v<version>', e.g. 'sb3active/hopper/medium-v0'."
         ) from exc
-    if dataset_exists(dataset_id):
-        if not overwrite:
-            raise DatasetError(
-                f"Dataset '{dataset_id}' already exists locally. "
-                "Fix: choose another id, or pass overwrite=True (CLI: --overwrite) to replace it."
-            )
-        minari.delete_dataset(dataset_id)
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    root = get_dataset_path()
+    if dataset_exists(dataset_id) and not overwrite:
+        raise DatasetError(
+            f"Dataset '{dataset_id}' already exists locally. "
+            "Fix: choose another id, or pass overwrite=True (CLI: --overwrite) to replace it."
+        )
+    if (root / dataset_id).exists() and not dataset_exists(dataset_id):  # a half-written one (older versions)
+        shutil.rmtree(root / dataset_id, ignore_errors=True)
 
     _register_robotics()
     make_kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     env = gym.make(env_id, **make_kwargs)
     if not isinstance(env.action_space, spaces.Box):
         raise DatasetError(f"Env '{env_id}' has a non-continuous action space {env.action_space}.")
+    # the random policy's value on the env the dataset is evaluated on (its time limit included)
+    ref_min = random_policy_value(gym.spec(eval_env_id) if eval_env_id else env.spec, n_episodes=ref_episodes, seed=0)
+    if ref_max_score is not None and not float(ref_max_score) > ref_min:
+        env.close()
+        raise DatasetError(
+            f"ref_max_score={ref_max_score} is not above ref_min_score={ref_min:.3f} (the random policy's mean "
+            f"return on {eval_env_id or env_id}): a normalized score needs ref_min_score < ref_max_score. Nothing "
+            "was collected. Fix: pass the return of an expert (D4RL's expert score), or expert_policy=."
+        )
     flatten = needs_flattening(env.observation_space)
     behavior = make_behavior_policy(policy, env.action_space, seed, deterministic, action_noise)
     expert = None if expert_policy is None else make_behavior_policy(expert_policy, env.action_space, seed,
@@ -280,14 +353,98 @@ def collect(
 
     all_returns = [float(np.sum(b.rewards)) for b in buffers]
     mean_return = float(np.mean(complete_returns)) if complete_returns else float(np.mean(all_returns))
-    ref_min = random_policy_value(eval_env_id or env_id, n_episodes=ref_episodes, seed=0)
     if expert is None and ref_max_score is None:
-        ref_max_score, ref_max_source = mean_return, "behaviour policy (mean return of the dataset's episodes)"
+        if mean_return > ref_min:
+            ref_max_score, ref_max_source = mean_return, "behaviour policy (mean return of the dataset's episodes)"
+        else:
+            ref_max_source = (
+                f"none: the behaviour policy's mean return {mean_return:.3f} is not above the random policy's "
+                f"{ref_min:.3f}, so it cannot be the score that normalizes to 1; pass expert_policy= or "
+                "ref_max_score= (CLI: --expert-policy, --ref-max-score)"
+            )
+            warnings.warn(
+                f"Dataset '{dataset_id}': no ref_max_score ({ref_max_source}); minari.get_normalized_score "
+                "cannot normalize its returns.",
+                stacklevel=2,
+            )
     elif expert is None:
         ref_max_source = "given"
     else:
         ref_max_source = f"expert policy {expert.description}, {ref_episodes} episodes (Minari)"
-    _create(
+    from sb3_active.storage import disk_full, disk_full_error
+
+    staged_root = root / STAGING / f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    _remove_stale_staging(root)
+    previous_root = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(staged_root)  # Minari writes where its root variable says
+    try:
+        _write_dataset(
+            _create, dataset_id, buffers, env, eval_env_id, behavior, author, author_email, code_permalink,
+            description or f"{behavior.description} on {env_id}, {n_steps} steps, seed {seed}", ref_min,
+            ref_max_score, expert, flatten, ref_episodes,
+        )
+        from minari.dataset.minari_storage import MinariStorage
+
+        storage = MinariStorage.read(get_dataset_path(dataset_id) / "data")
+        measured = storage.metadata.get("ref_max_score")
+        unordered = {}
+        if expert is not None and measured is not None and not float(measured) > ref_min:
+            ref_max_source = (
+                f"none: expert policy {expert.description} has a mean return of {float(measured):.3f} over "
+                f"{ref_episodes} episodes (Minari), not above the random policy's {ref_min:.3f}, so it cannot be "
+                "the score that normalizes to 1; pass a better expert_policy= or ref_max_score="
+            )
+            warnings.warn(f"Dataset '{dataset_id}': no ref_max_score ({ref_max_source}).", stacklevel=2)
+            unordered = {"ref_max_score": None, "expert_mean_return": float(measured)}
+        storage.update_metadata(
+            {
+                **unordered,
+                "behavior_policy": behavior.description,
+                "behavior_mean_return": mean_return,
+                "behavior_complete_episodes": len(complete_returns),
+                "collection_seed": int(seed),
+                "ref_min_score": float(ref_min),
+                "ref_min_score_episodes": int(ref_episodes),
+                "ref_max_score_source": ref_max_source,
+                "observation_flattened_for_policy": bool(flatten),
+            }
+        )
+    except BaseException as exc:
+        shutil.rmtree(staged_root, ignore_errors=True)
+        if disk_full(exc):
+            raise disk_full_error(root / dataset_id, exc if isinstance(exc, OSError) else None) from None
+        raise
+    finally:
+        if previous_root is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = previous_root
+    try:
+        _install(staged_root, dataset_id, root, overwrite)
+    finally:
+        shutil.rmtree(staged_root, ignore_errors=True)
+    return dataset_id
+
+
+def _write_dataset(
+    create: Callable[..., Any],
+    dataset_id: str,
+    buffers: list[Any],
+    env: gym.Env,
+    eval_env_id: str | None,
+    behavior: BehaviorPolicy,
+    author: str | None,
+    author_email: str | None,
+    code_permalink: str | None,
+    description: str,
+    ref_min: float,
+    ref_max_score: float | None,
+    expert: BehaviorPolicy | None,
+    flatten: bool,
+    ref_episodes: int,
+) -> None:
+    """Minari's ``create_dataset_from_buffers`` of the rolled-out episodes (at Minari's current root)."""
+    create(
         dataset_id=dataset_id,
         buffer=buffers,
         env=env.spec,
@@ -296,26 +453,10 @@ def collect(
         author=author or "sb3-active",
         author_email=author_email,
         code_permalink=code_permalink,
-        description=description or f"{behavior.description} on {env_id}, {n_steps} steps, seed {seed}",
+        description=description,
         ref_min_score=float(ref_min),
         ref_max_score=None if ref_max_score is None else float(ref_max_score),
         # Minari rolls the expert out itself on the eval env (raw observations: flatten them first)
         expert_policy=None if expert is None else _raw_observation_policy(expert, env.observation_space, flatten),
         num_episodes_average_score=int(ref_episodes),
     )
-    from minari.dataset.minari_storage import MinariStorage
-    from minari.storage.datasets_root_dir import get_dataset_path
-
-    storage = MinariStorage.read(get_dataset_path(dataset_id) / "data")
-    storage.update_metadata(
-        {
-            "behavior_policy": behavior.description,
-            "behavior_mean_return": mean_return,
-            "behavior_complete_episodes": len(complete_returns),
-            "collection_seed": int(seed),
-            "ref_min_score_episodes": int(ref_episodes),
-            "ref_max_score_source": ref_max_source,
-            "observation_flattened_for_policy": bool(flatten),
-        }
-    )
-    return dataset_id

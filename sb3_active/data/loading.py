@@ -137,6 +137,14 @@ def _open_minari(dataset_id_or_path: str | os.PathLike, download: bool):
             f"Dataset '{name}' not found ({exc}). Fix: load_dataset('{name}', download=True), or create it "
             "with `sb3-active collect`."
         ) from exc
+    except Exception as exc:  # a download that failed (no network, a proxy, a server error)
+        if not download:
+            raise
+        raise DatasetError(
+            f"Dataset '{name}' could not be downloaded ({type(exc).__name__}: {str(exc)[:200]}). Fix: check the "
+            "network (and any proxy) and try again, or download it on a machine that can (`minari download "
+            f"{name}`) and copy it into MINARI_DATASETS_PATH ({os.environ.get('MINARI_DATASETS_PATH', '~/.minari/datasets')})."
+        ) from None
 
 
 def _env_spaces(env_spec, name: str) -> tuple[gym.Space, gym.Space] | None:
