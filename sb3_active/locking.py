@@ -27,12 +27,23 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Self
 
 from sb3_active.errors import RunDirLockedError
 
-__all__ = ["LOCK_FILE", "RunDirLock", "RunDirLockedError", "lock_run_dir", "pid_alive", "remove_stale_temp_files"]
+__all__ = [
+    "DATASET_LOCKS",
+    "LOCK_FILE",
+    "RunDirLock",
+    "RunDirLockedError",
+    "lock_dataset",
+    "lock_run_dir",
+    "pid_alive",
+    "remove_stale_temp_files",
+]
 
 LOCK_FILE = ".lock"
 _TEMP = re.compile(r"^\..+\.tmp-(\d+)$")
@@ -193,3 +204,61 @@ def lock_run_dir(run_dir: str | os.PathLike[str], what: str = "sb3-active") -> R
         lock = RunDirLock(run_dir, fd, stale, removed)
         _held[key] = lock
         return lock
+
+
+#: the hidden folder of the Minari root holding one lock file per dataset id (Minari skips hidden folders)
+DATASET_LOCKS = ".sb3-active-locks"
+_dataset_holds: dict[str, int] = {}
+
+
+@contextmanager
+def lock_dataset(
+    dataset_id: str, root: str | os.PathLike[str], on_wait: Callable[[str], None] | None = None
+) -> Iterator[None]:
+    """Hold the exclusive lock of dataset ``dataset_id`` under the Minari ``root`` while it is checked and
+    collected: a second process *waits* (it does not fail), then finds the dataset the first one wrote.
+
+    Re-entrant within a process; the kernel drops the lock with its process (``flock``), as
+    :func:`lock_run_dir`'s.
+
+    :param on_wait: called once with the holder's description when the lock is held by another process
+    """
+    path = Path(root) / DATASET_LOCKS / (re.sub(r"[^A-Za-z0-9._-]+", "_", dataset_id) + ".lock")
+    key = str(path.resolve())
+    with _guard:
+        if _dataset_holds.get(key):
+            _dataset_holds[key] += 1
+            reentered = True
+        else:
+            reentered = False
+    if reentered:
+        try:
+            yield
+        finally:
+            with _guard:
+                _dataset_holds[key] -= 1
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if on_wait is not None:
+                on_wait(_describe(_read_holder(path)))
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        record = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(), "argv": list(sys.argv),
+                  "what": f"dataset {dataset_id}"}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(record).encode(), 0)
+        with _guard:
+            _dataset_holds[key] = 1
+        try:
+            yield
+        finally:
+            with _guard:
+                _dataset_holds.pop(key, None)
+            os.ftruncate(fd, 0)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)

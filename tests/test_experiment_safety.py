@@ -346,3 +346,82 @@ def test_active_o2o_load_accepts_the_seed_folder_the_cli_prints(tiny_experiment,
         assert selector.run_dir == seed_dir / "online" and len(selector.history) == 5
     finally:
         selector.close()
+
+
+# ------------------------------------------------ 10. lock order: run dir first, one collector per dataset (issue 21)
+COLLECTOR = textwrap.dedent(
+    """
+    import os, sys, time
+    import sb3_active.data as data
+    from sb3_active.experiments.experiment import ensure_dataset
+    from sb3_active.experiments.zoo import load_config
+
+    real = data.collect
+
+    def slow(*args, **kwargs):  # a collection long enough for the other process to arrive meanwhile
+        print("collecting", flush=True)
+        time.sleep(2)
+        return real(*args, **kwargs)
+
+    data.collect = slow
+    config = load_config(sys.argv[1])
+    open(sys.argv[2] + ".ready", "w").close()
+    while not os.path.exists(sys.argv[2] + ".go"):
+        time.sleep(0.05)
+    print(ensure_dataset(config, progress_bar=False).n_transitions, flush=True)
+    """
+)
+
+
+def test_two_processes_needing_one_missing_dataset_collect_it_once(tiny_experiment_yaml, tmp_path):
+    from sb3_active.data import dataset_exists
+
+    dataset_id = "test/pendulum/shared-v0"
+    yaml_text = tiny_experiment_yaml.replace("test/pendulum/tiny-experiment-v0", dataset_id).replace(
+        "n_steps: 400", "n_steps: 120")
+    (tmp_path / "cfg.yml").write_text(yaml_text)
+    (tmp_path / "collector.py").write_text(COLLECTOR)
+    assert not dataset_exists(dataset_id)
+    procs = [
+        subprocess.Popen([sys.executable, str(tmp_path / "collector.py"), str(tmp_path / "cfg.yml"),
+                          str(tmp_path / f"p{k}")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for k in range(2)
+    ]
+    try:
+        deadline = time.monotonic() + 120
+        while not all((tmp_path / f"p{k}.ready").exists() for k in range(2)):
+            assert all(p.poll() is None for p in procs) and time.monotonic() < deadline, "the collectors did not start"
+            time.sleep(0.1)
+        for k in range(2):
+            (tmp_path / f"p{k}.go").touch()
+        outputs = [p.communicate(timeout=300) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    for p, (out, err) in zip(procs, outputs):
+        assert p.returncode == 0 and out.split()[-1] == "120", err[-2000:]
+    assert sum(out.count("collecting") for out, _ in outputs) == 1  # the second waited, then found it
+    assert any("waiting for it" in err for _, err in outputs)
+
+
+def test_a_second_run_on_a_locked_fresh_dir_fails_before_collecting(tiny_experiment_yaml, tmp_path):
+    from sb3_active.data import dataset_exists
+
+    dataset_id = "test/pendulum/locked-first-v0"
+    config = _config(tmp_path, tiny_experiment_yaml, [("test/pendulum/tiny-experiment-v0", dataset_id)])
+    seed_dir = run_paths(config, 0, tmp_path / "runs").root
+    code = (
+        "import sys, time\nfrom sb3_active.locking import lock_run_dir\n"
+        "lock = lock_run_dir(sys.argv[1], 'sb3-active run')\nprint('held', flush=True)\ntime.sleep(120)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code, str(seed_dir)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        with pytest.raises(RunDirLockedError, match=f"PID {proc.pid}"):
+            run_experiment(config, root=tmp_path / "runs", seeds=[0], workers=0, stages=("pretrain",),
+                           progress_bar=False)
+        assert not dataset_exists(dataset_id)  # refused before the dataset stage
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()

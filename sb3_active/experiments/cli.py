@@ -302,11 +302,13 @@ def _bank(args: argparse.Namespace) -> int:
 
     config = _load(args)
     seeds = args.seed or list(config.seeds)
+    # one process per seed folder, locked before the dataset is collected (the kernel drops a lock on exit)
+    locks = {seed: lock_seed_dir(run_paths(config, seed, args.run_dir), "sb3-active bank") for seed in seeds}
     data = ensure_dataset(config, behavior_policy=args.behavior_policy, progress_bar=not args.no_progress)
     validate_candidates(config, data)  # every candidate's values, before any candidate is trained
     for seed in seeds:
         paths = run_paths(config, seed, args.run_dir)
-        lock = lock_seed_dir(paths, "sb3-active bank")  # one process per seed folder; the kernel drops it on exit
+        lock = locks[seed]
         prepare_run_dir(config, paths, seed, data)
         pretrain_candidates(
             config, seed, paths, progress_bar=not args.no_progress, data=data, **_parallel_kwargs(args)

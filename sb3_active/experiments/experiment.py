@@ -10,6 +10,7 @@ has spent its budget does nothing, a recorded lineage is not recorded again.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -284,46 +285,21 @@ def ensure_dataset(
     :return: the ``OfflineData``
     :raises ExperimentError: dataset missing and no recipe, or a recipe whose checkpoint is missing
     """
-    from sb3_active.data import DatasetError, collect, dataset_exists, load_dataset
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    from sb3_active.data import DatasetError, dataset_exists, load_dataset
+    from sb3_active.locking import lock_dataset
 
     spec = config.dataset
     is_path = os.path.exists(spec.id)
     if not is_path and not dataset_exists(spec.id) and not spec.download:
-        recipe = spec.collect
-        if recipe is None and behavior_policy is None:
-            raise ExperimentError(
-                f"{config.path}: dataset '{spec.id}' is not in the local Minari root "
-                f"({os.environ.get('MINARI_DATASETS_PATH', '~/.minari/datasets')}) and experiment "
-                f"'{config.name}' has no dataset.collect recipe. Fix: build it with `sb3-active collect`, "
-                "add a collect: recipe, or set dataset.download: true for a remote Minari dataset."
-            )
-        policy: str = behavior_policy or (recipe.policy if recipe else "random")
-        n_steps = recipe.n_steps if recipe else None
-        if n_steps is None:
-            raise ExperimentError(f"{config.path}: dataset '{spec.id}' is missing; add dataset.collect.n_steps.")
-        if policy == "train":
-            where = Path(behavior_dir or Path("runs") / config.name) / "behavior_policy.zip"
-            policy = str(_train_behavior_policy(config, where, progress_bar))
-        elif policy != "random":
-            expanded = os.path.expanduser(os.path.expandvars(policy))
-            if "$" in expanded or not os.path.isfile(expanded):
-                raise ExperimentError(
-                    f"{config.path}: key '{config.name}.dataset.collect.policy': behaviour policy {policy!r} "
-                    f"not found (as {expanded!r}). Fix: set the environment variable it names, or pass "
-                    "--behavior-policy PATH to an SB3 checkpoint .zip."
-                )
-            policy = expanded
-        _say(f"Dataset '{spec.id}' is missing: collecting {n_steps} transitions on {config.env_id} with {policy}")
-        collect(
-            config.env_id,
-            policy=policy,
-            n_steps=n_steps,
-            dataset_id=spec.id,
-            seed=recipe.seed if recipe else 0,
-            deterministic=recipe.deterministic if recipe else False,
-            action_noise=recipe.action_noise if recipe else 0.0,
-            progress_bar=progress_bar,
-        )
+        # one collector per dataset id: a second process (another seed folder, another experiment on the same
+        # id) waits here, then finds the dataset the first one wrote
+        with lock_dataset(spec.id, get_dataset_path(), on_wait=lambda holder: _say(
+            f"Dataset '{spec.id}' is being collected by {holder}: waiting for it"
+        )):
+            if not dataset_exists(spec.id):
+                _collect_dataset(config, behavior_policy, behavior_dir, progress_bar)
     try:
         data = load_dataset(spec.id, download=spec.download)
     except DatasetError as exc:
@@ -338,6 +314,53 @@ def ensure_dataset(
         return wrapped_data(data, config.env_wrappers)  # refused here, before anything is trained
     except DatasetError as exc:
         raise ExperimentError(f"{config.path}: key '{config.name}.env_wrapper': {exc}") from None
+
+
+def _collect_dataset(
+    config: ExperimentConfig,
+    behavior_policy: str | None,
+    behavior_dir: str | os.PathLike[str] | None,
+    progress_bar: bool,
+) -> None:
+    """Collect the experiment's missing dataset with its recipe (the caller holds the dataset's lock)."""
+    from sb3_active.data import collect
+
+    spec = config.dataset
+    recipe = spec.collect
+    if recipe is None and behavior_policy is None:
+        raise ExperimentError(
+            f"{config.path}: dataset '{spec.id}' is not in the local Minari root "
+            f"({os.environ.get('MINARI_DATASETS_PATH', '~/.minari/datasets')}) and experiment "
+            f"'{config.name}' has no dataset.collect recipe. Fix: build it with `sb3-active collect`, "
+            "add a collect: recipe, or set dataset.download: true for a remote Minari dataset."
+        )
+    policy: str = behavior_policy or (recipe.policy if recipe else "random")
+    n_steps = recipe.n_steps if recipe else None
+    if n_steps is None:
+        raise ExperimentError(f"{config.path}: dataset '{spec.id}' is missing; add dataset.collect.n_steps.")
+    if policy == "train":
+        where = Path(behavior_dir or Path("runs") / config.name) / "behavior_policy.zip"
+        policy = str(_train_behavior_policy(config, where, progress_bar))
+    elif policy != "random":
+        expanded = os.path.expanduser(os.path.expandvars(policy))
+        if "$" in expanded or not os.path.isfile(expanded):
+            raise ExperimentError(
+                f"{config.path}: key '{config.name}.dataset.collect.policy': behaviour policy {policy!r} "
+                f"not found (as {expanded!r}). Fix: set the environment variable it names, or pass "
+                "--behavior-policy PATH to an SB3 checkpoint .zip."
+            )
+        policy = expanded
+    _say(f"Dataset '{spec.id}' is missing: collecting {n_steps} transitions on {config.env_id} with {policy}")
+    collect(
+        config.env_id,
+        policy=policy,
+        n_steps=n_steps,
+        dataset_id=spec.id,
+        seed=recipe.seed if recipe else 0,
+        deterministic=recipe.deterministic if recipe else False,
+        action_noise=recipe.action_noise if recipe else 0.0,
+        progress_bar=progress_bar,
+    )
 
 
 #: wrapped datasets of this process, by dataset object then wrappers: a job wraps once, not once per call;
@@ -955,17 +978,18 @@ def run_experiment(
             f"{config.path}: --seed {unknown[0]} is not in key '{config.name}.seeds'. "
             f"Allowed: {', '.join(map(str, config.seeds))}"
         )
-    data = ensure_dataset(
-        config, behavior_policy=behavior_policy, behavior_dir=Path(root) / config.name, progress_bar=progress_bar
-    )
-    if "pretrain" in stages:  # every candidate's values, before any candidate is trained
-        validate_candidates(config, data)
-    out: list[RunPaths] = []
-    for seed in seeds:
-        paths = run_paths(config, seed, root)
-        with lock_seed_dir(paths, "sb3-active run"):
+    out: list[RunPaths] = [run_paths(config, seed, root) for seed in seeds]
+    with contextlib.ExitStack() as locks:
+        # every seed folder's lock first: a second `run` on them fails at once, before any dataset is collected
+        for paths in out:
+            locks.enter_context(lock_seed_dir(paths, "sb3-active run"))
+        data = ensure_dataset(
+            config, behavior_policy=behavior_policy, behavior_dir=Path(root) / config.name, progress_bar=progress_bar
+        )
+        if "pretrain" in stages:  # every candidate's values, before any candidate is trained
+            validate_candidates(config, data)
+        for seed, paths in zip(seeds, out):
             _run_seed_stages(config, seed, paths, data, stages, backend, workers, address, progress_bar)
-        out.append(paths)
     if "report" in stages and len(seeds) > 1:
         from sb3_active.experiments.report import write_experiment_summary
 
