@@ -21,6 +21,8 @@ Run directory (every file written atomically: temp file, fsync, ``os.replace``):
     env_factories.pkl           only for factories JSON cannot declare: opened by ``load(trust_pickles=True)`` only
     pseudo_value.json           v_R as measured once (outside the budget; see ``sb3_active.online.evaluation``)
     state.json                  the commit point: selection state, ledger, history, best, per-lineage manifests
+                                (file names only, checked on resume: see ``manifest_files``), and the plan of
+                                the iteration in progress (so a lost ``inflight.json`` still charges it)
     history.json                the history alone (a copy of state.json's, for readers)
     inflight.json               the iteration in progress (lineage, transitions spent so far); absent between iterations
     lineages/<lineage>/         model_it<t>.zip (weights, optimizers, counters), rng_it<t>.json (RNG streams),
