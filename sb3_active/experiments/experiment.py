@@ -979,17 +979,26 @@ def run_experiment(
             f"Allowed: {', '.join(map(str, config.seeds))}"
         )
     out: list[RunPaths] = [run_paths(config, seed, root) for seed in seeds]
-    with contextlib.ExitStack() as locks:
-        # every seed folder's lock first: a second `run` on them fails at once, before any dataset is collected
-        for paths in out:
-            locks.enter_context(lock_seed_dir(paths, "sb3-active run"))
-        data = ensure_dataset(
-            config, behavior_policy=behavior_policy, behavior_dir=Path(root) / config.name, progress_bar=progress_bar
-        )
-        if "pretrain" in stages:  # every candidate's values, before any candidate is trained
-            validate_candidates(config, data)
-        for seed, paths in zip(seeds, out):
-            _run_seed_stages(config, seed, paths, data, stages, backend, workers, address, progress_bar)
+    # folders the locks below create: removed again if the run stops before writing anything in them
+    fresh = [p for p in (Path(root), Path(root) / config.name, *(paths.root for paths in out)) if not p.exists()]
+    started = False
+    try:
+        with contextlib.ExitStack() as locks:
+            # every seed folder's lock first: a second `run` fails at once, before any dataset is collected
+            for paths in out:
+                locks.enter_context(lock_seed_dir(paths, "sb3-active run"))
+            data = ensure_dataset(
+                config, behavior_policy=behavior_policy, behavior_dir=Path(root) / config.name,
+                progress_bar=progress_bar,
+            )
+            if "pretrain" in stages:  # every candidate's values, before any candidate is trained
+                validate_candidates(config, data)
+            started = True
+            for seed, paths in zip(seeds, out):
+                _run_seed_stages(config, seed, paths, data, stages, backend, workers, address, progress_bar)
+    finally:
+        if not started:
+            _remove_unused(fresh)
     if "report" in stages and len(seeds) > 1:
         from sb3_active.experiments.report import write_experiment_summary
 
@@ -997,6 +1006,22 @@ def run_experiment(
         if summary is not None:
             print(f"Summary over seeds: {summary}")
     return out
+
+
+def _remove_unused(folders: list[Path]) -> None:
+    """Remove ``folders`` (made by this run's locks) again where they hold nothing but a released lock file."""
+    from sb3_active.locking import LOCK_FILE
+
+    for folder in sorted(folders, key=lambda p: len(p.parts), reverse=True):
+        lock = folder / LOCK_FILE
+        try:
+            if {p.name for p in folder.iterdir()} <= {LOCK_FILE}:
+                if lock.exists() and lock.read_bytes():  # a holder's record: another process uses it
+                    continue
+                lock.unlink(missing_ok=True)
+            folder.rmdir()
+        except OSError:  # not empty (another process, a dataset's behaviour policy): kept
+            continue
 
 
 def _run_seed_stages(
