@@ -10,6 +10,7 @@ has spent its budget does nothing, a recorded lineage is not recorded again.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -20,7 +21,14 @@ from pathlib import Path
 from typing import Any
 
 from sb3_active.errors import ConfigError, ExperimentError
-from sb3_active.experiments.layout import RunPaths, read_experiment, run_paths, write_json
+from sb3_active.experiments.layout import (
+    RunPaths,
+    read_candidate,
+    read_experiment,
+    read_online_settings,
+    run_paths,
+    write_json,
+)
 from sb3_active.experiments.parallel import Job, run_jobs
 from sb3_active.experiments.zoo import (
     CandidateSpec,
@@ -277,46 +285,21 @@ def ensure_dataset(
     :return: the ``OfflineData``
     :raises ExperimentError: dataset missing and no recipe, or a recipe whose checkpoint is missing
     """
-    from sb3_active.data import DatasetError, collect, dataset_exists, load_dataset
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    from sb3_active.data import DatasetError, dataset_exists, load_dataset
+    from sb3_active.locking import lock_dataset
 
     spec = config.dataset
     is_path = os.path.exists(spec.id)
     if not is_path and not dataset_exists(spec.id) and not spec.download:
-        recipe = spec.collect
-        if recipe is None and behavior_policy is None:
-            raise ExperimentError(
-                f"{config.path}: dataset '{spec.id}' is not in the local Minari root "
-                f"({os.environ.get('MINARI_DATASETS_PATH', '~/.minari/datasets')}) and experiment "
-                f"'{config.name}' has no dataset.collect recipe. Fix: build it with `sb3-active collect`, "
-                "add a collect: recipe, or set dataset.download: true for a remote Minari dataset."
-            )
-        policy: str = behavior_policy or (recipe.policy if recipe else "random")
-        n_steps = recipe.n_steps if recipe else None
-        if n_steps is None:
-            raise ExperimentError(f"{config.path}: dataset '{spec.id}' is missing; add dataset.collect.n_steps.")
-        if policy == "train":
-            where = Path(behavior_dir or Path("runs") / config.name) / "behavior_policy.zip"
-            policy = str(_train_behavior_policy(config, where, progress_bar))
-        elif policy != "random":
-            expanded = os.path.expanduser(os.path.expandvars(policy))
-            if "$" in expanded or not os.path.isfile(expanded):
-                raise ExperimentError(
-                    f"{config.path}: key '{config.name}.dataset.collect.policy': behaviour policy {policy!r} "
-                    f"not found (as {expanded!r}). Fix: set the environment variable it names, or pass "
-                    "--behavior-policy PATH to an SB3 checkpoint .zip."
-                )
-            policy = expanded
-        _say(f"Dataset '{spec.id}' is missing: collecting {n_steps} transitions on {config.env_id} with {policy}")
-        collect(
-            config.env_id,
-            policy=policy,
-            n_steps=n_steps,
-            dataset_id=spec.id,
-            seed=recipe.seed if recipe else 0,
-            deterministic=recipe.deterministic if recipe else False,
-            action_noise=recipe.action_noise if recipe else 0.0,
-            progress_bar=progress_bar,
-        )
+        # one collector per dataset id: a second process (another seed folder, another experiment on the same
+        # id) waits here, then finds the dataset the first one wrote
+        with lock_dataset(spec.id, get_dataset_path(), on_wait=lambda holder: _say(
+            f"Dataset '{spec.id}' is being collected by {holder}: waiting for it"
+        )):
+            if not dataset_exists(spec.id):
+                _collect_dataset(config, behavior_policy, behavior_dir, progress_bar)
     try:
         data = load_dataset(spec.id, download=spec.download)
     except DatasetError as exc:
@@ -331,6 +314,53 @@ def ensure_dataset(
         return wrapped_data(data, config.env_wrappers)  # refused here, before anything is trained
     except DatasetError as exc:
         raise ExperimentError(f"{config.path}: key '{config.name}.env_wrapper': {exc}") from None
+
+
+def _collect_dataset(
+    config: ExperimentConfig,
+    behavior_policy: str | None,
+    behavior_dir: str | os.PathLike[str] | None,
+    progress_bar: bool,
+) -> None:
+    """Collect the experiment's missing dataset with its recipe (the caller holds the dataset's lock)."""
+    from sb3_active.data import collect
+
+    spec = config.dataset
+    recipe = spec.collect
+    if recipe is None and behavior_policy is None:
+        raise ExperimentError(
+            f"{config.path}: dataset '{spec.id}' is not in the local Minari root "
+            f"({os.environ.get('MINARI_DATASETS_PATH', '~/.minari/datasets')}) and experiment "
+            f"'{config.name}' has no dataset.collect recipe. Fix: build it with `sb3-active collect`, "
+            "add a collect: recipe, or set dataset.download: true for a remote Minari dataset."
+        )
+    policy: str = behavior_policy or (recipe.policy if recipe else "random")
+    n_steps = recipe.n_steps if recipe else None
+    if n_steps is None:
+        raise ExperimentError(f"{config.path}: dataset '{spec.id}' is missing; add dataset.collect.n_steps.")
+    if policy == "train":
+        where = Path(behavior_dir or Path("runs") / config.name) / "behavior_policy.zip"
+        policy = str(_train_behavior_policy(config, where, progress_bar))
+    elif policy != "random":
+        expanded = os.path.expanduser(os.path.expandvars(policy))
+        if "$" in expanded or not os.path.isfile(expanded):
+            raise ExperimentError(
+                f"{config.path}: key '{config.name}.dataset.collect.policy': behaviour policy {policy!r} "
+                f"not found (as {expanded!r}). Fix: set the environment variable it names, or pass "
+                "--behavior-policy PATH to an SB3 checkpoint .zip."
+            )
+        policy = expanded
+    _say(f"Dataset '{spec.id}' is missing: collecting {n_steps} transitions on {config.env_id} with {policy}")
+    collect(
+        config.env_id,
+        policy=policy,
+        n_steps=n_steps,
+        dataset_id=spec.id,
+        seed=recipe.seed if recipe else 0,
+        deterministic=recipe.deterministic if recipe else False,
+        action_noise=recipe.action_noise if recipe else 0.0,
+        progress_bar=progress_bar,
+    )
 
 
 #: wrapped datasets of this process, by dataset object then wrappers: a job wraps once, not once per call;
@@ -455,6 +485,9 @@ def pretrain_candidate(
     pretrain(model, data, candidate.pretrain_steps, callback=callback, progress_bar=False,
              schedule_steps=schedule_steps)
     seconds = time.perf_counter() - start
+    # saved without its absolute tensorboard_log (SB3 keeps it in the zip): the online stage and the curve
+    # bank point each model's logger at the run dir's own tb/ folder, wherever the run dir is then
+    model.tensorboard_log = None
     path = atomic_write(model_path, model.save)
     env.close()
     return {
@@ -567,7 +600,7 @@ def pretrain_candidates(
     for i, candidate in enumerate(config.candidates):
         info_path = paths.candidate_file(candidate.name)
         if _pretrained(paths, candidate.name):
-            info = json.loads(info_path.read_text())
+            info = read_candidate(paths, candidate.name)
             if _pretrain_view(info.get("spec")) != _pretrain_view(candidate.to_dict()):
                 raise ExperimentError(
                     f"{info_path} was pretrained with another spec than candidate '{candidate.name}' of "
@@ -607,6 +640,8 @@ def pretrain_candidates(
         def finished(j: int, summary: dict[str, Any]) -> str:
             i = index_of_job[j]
             candidate = config.candidates[i]
+            # relative to the seed folder, as every path a run dir stores (a moved run dir stays whole)
+            summary = {**summary, "model_path": paths.model_path(candidate.name).relative_to(paths.root).as_posix()}
             write_json(paths.candidate_file(candidate.name), {"spec": candidate.to_dict(), "summary": summary})
             summaries[i] = {**summary, "skipped": False}
             return candidate.name
@@ -685,7 +720,7 @@ def select(
     settings = {k: described[k] for k in ONLINE_KEYS if k in described}  # keys left out when unset stay out
     settings_file = paths.online_settings
     if paths.online_state.is_file():
-        before = json.loads(settings_file.read_text()) if settings_file.is_file() else settings
+        before = read_online_settings(paths) if settings_file.is_file() else settings
         changed = [
             f"{k}: {before.get(k)!r} -> {settings.get(k)!r}" for k in ONLINE_KEYS if before.get(k) != settings.get(k)
         ]
@@ -700,7 +735,10 @@ def select(
         from sb3_active.online.checks import dataset_env_factories
 
         train_env, eval_env = dataset_env_factories(data, config.fixed_reset_seed)
-        selector = ActiveO2O.load(str(paths.online), env=train_env, eval_env=eval_env, offline_data=data)
+        selector = ActiveO2O.load(
+            str(paths.online), env=train_env, eval_env=eval_env, offline_data=data,
+            tensorboard_log=str(paths.tensorboard / "online"),  # where the seed folder is now
+        )
         _say(f"Resuming the online stage in {paths.online}")
     else:
         models = load_pretrained(config, paths, data)
@@ -815,7 +853,16 @@ def record_bank(
     for i, candidate in enumerate(config.candidates):
         out = paths.bank / f"lineage_{i:03d}.json"
         if out.is_file():
-            rec = json.loads(out.read_text())
+            from sb3_active.errors import RunDirError
+            from sb3_active.storage import read_json_file
+
+            try:  # a record that does not read back (a kill, a full disk, an edit) is recorded again
+                rec = read_json_file(out, f"curve-bank record of lineage '{candidate.name}'", keys=("values",))
+                if not isinstance(rec["values"], list) or not all(isinstance(v, int | float) for v in rec["values"]):
+                    raise RunDirError(f"'{out}' holds non-numeric values")
+            except RunDirError as exc:
+                _say(f"{exc} It is recorded again.")
+                rec = {}
             same = (rec.get("name"), rec.get("n_iterations"), rec.get("seed"), rec.get("true_eval_episodes"))
             if same == (candidate.name, n, seed, true_eval_episodes):
                 records[i] = rec
@@ -887,13 +934,18 @@ def record_bank(
 def _bank_pseudo_value(config: ExperimentConfig, seed: int, paths: RunPaths, data: Any) -> float:
     """v_R for a curve bank: the online stage's measurement if it made one, else measured once and kept
     in ``bank/pseudo_value.json`` (its transitions are outside the budget, as the live run's)."""
+    from sb3_active.errors import RunDirError
     from sb3_active.online.checks import dataset_env_factories
     from sb3_active.online.evaluation import pseudo_value_record
+    from sb3_active.storage import read_json_file
 
     for path in (paths.online / "pseudo_value.json", paths.bank / "pseudo_value.json"):
-        try:
-            record = json.loads(path.read_text())
-        except (OSError, ValueError):
+        if not path.is_file():
+            continue
+        try:  # an unreadable record is measured again (outside the budget)
+            record = read_json_file(path, "the measured v_R", numbers=("value",))
+        except RunDirError as exc:
+            _say(f"{exc} v_R is measured again.")
             continue
         if isinstance(record, dict) and record.get("episodes") == 10 and record.get("seed") == seed:
             return float(record["value"])
@@ -926,17 +978,27 @@ def run_experiment(
             f"{config.path}: --seed {unknown[0]} is not in key '{config.name}.seeds'. "
             f"Allowed: {', '.join(map(str, config.seeds))}"
         )
-    data = ensure_dataset(
-        config, behavior_policy=behavior_policy, behavior_dir=Path(root) / config.name, progress_bar=progress_bar
-    )
-    if "pretrain" in stages:  # every candidate's values, before any candidate is trained
-        validate_candidates(config, data)
-    out: list[RunPaths] = []
-    for seed in seeds:
-        paths = run_paths(config, seed, root)
-        with lock_seed_dir(paths, "sb3-active run"):
-            _run_seed_stages(config, seed, paths, data, stages, backend, workers, address, progress_bar)
-        out.append(paths)
+    out: list[RunPaths] = [run_paths(config, seed, root) for seed in seeds]
+    # folders the locks below create: removed again if the run stops before writing anything in them
+    fresh = [p for p in (Path(root), Path(root) / config.name, *(paths.root for paths in out)) if not p.exists()]
+    started = False
+    try:
+        with contextlib.ExitStack() as locks:
+            # every seed folder's lock first: a second `run` fails at once, before any dataset is collected
+            for paths in out:
+                locks.enter_context(lock_seed_dir(paths, "sb3-active run"))
+            data = ensure_dataset(
+                config, behavior_policy=behavior_policy, behavior_dir=Path(root) / config.name,
+                progress_bar=progress_bar,
+            )
+            if "pretrain" in stages:  # every candidate's values, before any candidate is trained
+                validate_candidates(config, data)
+            started = True
+            for seed, paths in zip(seeds, out):
+                _run_seed_stages(config, seed, paths, data, stages, backend, workers, address, progress_bar)
+    finally:
+        if not started:
+            _remove_unused(fresh)
     if "report" in stages and len(seeds) > 1:
         from sb3_active.experiments.report import write_experiment_summary
 
@@ -944,6 +1006,22 @@ def run_experiment(
         if summary is not None:
             print(f"Summary over seeds: {summary}")
     return out
+
+
+def _remove_unused(folders: list[Path]) -> None:
+    """Remove ``folders`` (made by this run's locks) again where they hold nothing but a released lock file."""
+    from sb3_active.locking import LOCK_FILE
+
+    for folder in sorted(folders, key=lambda p: len(p.parts), reverse=True):
+        lock = folder / LOCK_FILE
+        try:
+            if {p.name for p in folder.iterdir()} <= {LOCK_FILE}:
+                if lock.exists() and lock.read_bytes():  # a holder's record: another process uses it
+                    continue
+                lock.unlink(missing_ok=True)
+            folder.rmdir()
+        except OSError:  # not empty (another process, a dataset's behaviour policy): kept
+            continue
 
 
 def _run_seed_stages(
