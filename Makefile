@@ -4,17 +4,20 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 # CPU build of torch that lies on this kind of machine (pyproject keeps torch>=2.3 for users).
 TORCH_PIN ?= torch==2.13.0
+# the tested version of every dependency (pyproject.toml keeps wide ranges); CONSTRAINTS= to install without it
+CONSTRAINTS ?= constraints.txt
+CONSTRAINT_ARGS := $(if $(CONSTRAINTS),-c $(CONSTRAINTS))
 STAMP := $(VENV)/.installed
 
 .PHONY: venv test demo lint datasets configs clean
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml $(CONSTRAINTS)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip
-	$(PY) -m pip install "$(TORCH_PIN)"
-	$(PY) -m pip install -e ".[test,ray,stats]"
+	$(PY) -m pip install $(CONSTRAINT_ARGS) "$(TORCH_PIN)"
+	$(PY) -m pip install $(CONSTRAINT_ARGS) -e ".[test,ray,stats]"
 	touch $(STAMP)
 
 # pytest exits 5 when it collected no test: that is a failure here, not a pass.

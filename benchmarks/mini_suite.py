@@ -286,8 +286,13 @@ def live_history(work: Path, name: str, seed: int) -> list[dict[str, Any]] | Non
     return [{k: h.get(k) for k in keys} for h in json.loads(state_file.read_text()).get("history") or []]
 
 
-#: packages whose versions can change a bank's numbers (kept with the facts of a bank recorded here)
-PACKAGES = ("stable_baselines3", "torch", "numpy", "gymnasium", "gymnasium_robotics", "mujoco", "minari")
+#: packages whose versions can change a bank's numbers (kept with the facts of a bank recorded here): sb3-active,
+#: what its candidates, envs and datasets run on (sb3_contrib: imported by sb3_active.offline; h5py: Minari's
+#: storage). constraints.txt pins them all for `make venv`.
+PACKAGES = (
+    "sb3_active", "stable_baselines3", "sb3_contrib", "torch", "numpy", "gymnasium", "gymnasium_robotics",
+    "mujoco", "minari", "h5py",
+)
 
 
 def package_versions() -> dict[str, str | None]:

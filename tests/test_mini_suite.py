@@ -121,3 +121,13 @@ def test_suite_configs_follow_the_zoo_grid():
     assert all("hyperparams" not in e for e in paper["candidates"])
     with pytest.raises(SystemExit, match="unknown"):
         driver.DatasetSpec.parse("cartpole-medium")
+
+
+def test_bank_facts_record_every_package_a_bank_runs_on():
+    from importlib import metadata
+
+    versions = _driver().package_versions()
+    # sb3-active itself, the RL libraries its candidates come from, and the env and dataset stack
+    for name in ("sb3_active", "stable_baselines3", "sb3_contrib", "torch", "numpy", "gymnasium",
+                 "gymnasium_robotics", "mujoco", "minari", "h5py"):
+        assert versions[name] == metadata.version(name), name
