@@ -470,3 +470,56 @@ def test_evaluate_pretrained_survives_a_crash_in_the_middle_of_a_pretrained_eval
         assert [h["lineage"] for h in history] == outcome.choices
         assert ledger.spent == outcome.transitions_spent == budget
     again.close()
+
+
+# ------------------------------------------------------------------------------------------ torch threads
+def test_learn_runs_on_one_torch_thread_unless_the_program_chose_and_restores_the_count(tmp_path, monkeypatch):
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sb3_active import threads
+
+    class Threads(BaseCallback):
+        def __init__(self, fail: bool = False) -> None:
+            super().__init__()
+            self.fail = fail
+            self.seen: set[int] = set()
+
+        def _on_step(self) -> bool:
+            self.seen.add(torch.get_num_threads())
+            if self.fail:
+                raise RuntimeError("a callback failed")
+            return True
+
+    def learn(name: str, callback: Threads) -> set[int]:
+        run = ActiveO2O(
+            make_models(1), env=pendulum, rule="fta", train_steps=TRAIN, eval_steps=EVAL,
+            run_dir=tmp_path / name, pseudo_value=-1000.0, seed=0,
+        )
+        try:
+            run.learn(TRAIN + EVAL, callback=callback)
+            return run.callbacks["0_sac"][0].seen
+        finally:
+            run.close()
+
+    for name in threads.THREAD_VARIABLES:  # the test session sets OMP_NUM_THREADS=1 (conftest)
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(threads, "_CHOSEN", False)
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        monkeypatch.setattr(threads, "_COUNT_AT_IMPORT", 2)  # torch's own count: nobody chose it
+        assert learn("default", Threads()) == {1}
+        assert torch.get_num_threads() == 2  # set back
+        with pytest.raises(RuntimeError, match="a callback failed"):
+            learn("raises", Threads(fail=True))
+        assert torch.get_num_threads() == 2  # set back when learn raises too
+        torch.set_num_threads(3)  # the program's own torch.set_num_threads: kept
+        assert learn("torch", Threads()) == {3} and torch.get_num_threads() == 3
+        threads.set_torch_threads(2)  # sb3_active's knob, even at torch's own count: kept
+        assert learn("knob", Threads()) == {2} and torch.get_num_threads() == 2
+        monkeypatch.setattr(threads, "_CHOSEN", False)
+        monkeypatch.setenv("OMP_NUM_THREADS", "2")  # chosen through the environment: kept
+        assert learn("env", Threads()) == {2}
+    finally:
+        torch.set_num_threads(previous)

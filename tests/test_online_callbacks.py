@@ -4,6 +4,7 @@ candidates refused, and the TensorBoard custom-scalars layout read back."""
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import gymnasium as gym
@@ -12,10 +13,13 @@ import pytest
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import (
+    BaseCallback,
     CallbackList,
     CheckpointCallback,
     EvalCallback,
     StopTrainingOnMaxEpisodes,
+    StopTrainingOnNoModelImprovement,
+    StopTrainingOnRewardThreshold,
 )
 from stable_baselines3.common.logger import configure
 
@@ -156,6 +160,36 @@ def test_learn_accepts_callbacks_like_sb3_and_copies_them_per_lineage(tmp_path, 
     run.close()
 
 
+class Steps(BaseCallback):
+    """Counts the transitions it saw and keeps the model it trained with (what a user reads after learn)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[int] = []
+
+    def _on_step(self) -> bool:
+        self.seen.append(self.num_timesteps)
+        return True
+
+
+def test_the_per_lineage_copies_are_selector_callbacks(tmp_path):
+    mine = Steps()
+    checkpoint = CheckpointCallback(save_freq=TRAIN, save_path=str(tmp_path / "ckpt"))
+    run = selector({"a": sac(0), "b": sac(1)}, tmp_path, callbacks=[checkpoint])
+    assert run.callbacks == {"a": [], "b": []}  # nothing copied before learn
+    run.learn(4 * (TRAIN + EVAL), callback=mine)
+    assert mine.seen == [] and mine.n_calls == 0  # the object given is a template: it holds nothing
+    assert sorted(run.callbacks) == ["a", "b"]
+    for name, lineage in zip(("a", "b"), run.lineages):
+        own_checkpoint, own = run.callbacks[name]  # the order given: ActiveO2O's, then learn's
+        assert type(own_checkpoint) is CheckpointCallback and type(own) is Steps
+        assert own is not mine and own.model is lineage.model
+        # fta: two iterations of TRAIN transitions each on every lineage
+        assert own.seen == list(range(1, 2 * TRAIN + 1)) and own_checkpoint.n_calls == 2 * TRAIN
+    assert run.callbacks["a"][1] is not run.callbacks["b"][1]
+    run.close()
+
+
 def test_learn_accepts_a_mapping_of_callbacks_per_lineage(tmp_path):
     ckpt = tmp_path / "ckpt"
     everyone = CheckpointCallback(save_freq=TRAIN, save_path=str(ckpt / "all"), name_prefix="m")
@@ -174,24 +208,128 @@ def test_learn_accepts_a_mapping_of_callbacks_per_lineage(tmp_path):
 
 
 def test_stop_training_callback_ends_the_iteration_early_and_charges_what_was_spent(tmp_path):
-    n_iterations, train = 3, 120  # an episode is 50 steps: the first iteration stops after 50 transitions
+    n_iterations, train = 3, 120  # an episode is 50 steps: every iteration stops after 50 transitions
     run = selector([sac()], tmp_path, train_steps=train)
-    run.learn(n_iterations * (train + EVAL), callback=StopTrainingOnMaxEpisodes(max_episodes=1))
+    with pytest.warns(UserWarning, match=r"stopped 3 of 3 iterations early \(210 fine-tuning transitions fewer"):
+        run.learn(n_iterations * (train + EVAL), callback=StopTrainingOnMaxEpisodes(max_episodes=1))
     history = run.history
     assert len(history) == n_iterations  # every iteration was evaluated and recorded
-    assert history[0]["train_transitions"] == 50 and history[0]["stopped_early"]
-    # the callback's episode count carries over (one SB3 callback over several learn calls): stops at once
-    assert [h["train_transitions"] for h in history[1:]] == [1, 1]
+    # max_episodes bounds each iteration (one learn() call): SB3's count would span them all and stop every
+    # later iteration after one transition
+    assert [h["train_transitions"] for h in history] == [50, 50, 50]
+    assert all(h["stopped_early"] for h in history)
     ledger = run.ledger
-    assert ledger.counts["train"] == [52] and ledger.counts["eval"] == [n_iterations * EVAL]
-    assert run.lineages[0].model.num_timesteps == 52
+    assert ledger.counts["train"] == [150] and ledger.counts["eval"] == [n_iterations * EVAL]
+    assert run.lineages[0].model.num_timesteps == 150
+    assert run.callbacks["0_sac"][0].n_episodes == 1  # the last iteration's count
     # SB3 does not store the transition on which a callback stopped it
-    assert run.lineages[0].model.replay_buffer.size() == 49
+    assert run.lineages[0].model.replay_buffer.size() == 3 * 49
     assert all(np.isfinite(h["value"]) for h in history)
     run.close()
     again = ActiveO2O.load(tmp_path / "run")  # the run dir's buffer rows match what was stored
-    assert again.lineages[0].model.replay_buffer.size() == 49
+    assert again.lineages[0].model.replay_buffer.size() == 3 * 49
     again.close()
+
+
+def test_no_warning_when_no_callback_stops_an_iteration(tmp_path):
+    run = selector([sac()], tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        run.learn(2 * (TRAIN + EVAL) + 7, callback=StopTrainingOnMaxEpisodes(max_episodes=5))  # never reached
+    assert not any(h["stopped_early"] for h in run.history)
+    run.close()
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: StopTrainingOnRewardThreshold(reward_threshold=-100.0),
+        lambda: StopTrainingOnNoModelImprovement(max_no_improvement_evals=2),
+        lambda: CallbackList([CheckpointCallback(10, "ckpt"), StopTrainingOnRewardThreshold(-100.0)]),
+    ],
+    ids=["reward-threshold", "no-improvement", "in-a-callbacklist"],
+)
+def test_callbacks_that_need_an_eval_callback_parent_are_refused_before_anything_is_spent(tmp_path, make):
+    message = r"works only as an EvalCallback's callback.*Fix: drop it"
+    with pytest.raises(CallbackError, match=message):
+        selector([sac()], tmp_path, callbacks=[make()])
+    run = selector([sac()], tmp_path / "second")
+    with pytest.raises(CallbackError, match=message):  # SB3 would assert inside the first iteration
+        run.learn(2 * (TRAIN + EVAL), callback=make())
+    assert run.ledger is None and not (tmp_path / "second" / "run" / "state.json").exists()
+    run.close()
+
+
+class Hoarder(BaseCallback):
+    """Keeps an env where the old check (direct attributes only) did not look, and would step it."""
+
+    def __init__(self, where: str) -> None:
+        super().__init__()
+        env = pendulum()
+        self.steps = 0
+        if where == "list":
+            self.envs = [None, env]
+        elif where == "dict":
+            self.store = {"probe": {"eval": env}}
+        elif where == "object":
+            self.helper = type("Helper", (), {})()
+            self.helper.env = env
+        elif where == "partial":
+            self.step = functools.partial(env.step)
+        elif where == "closure":
+            self.step = lambda action: env.step(action)
+        elif where == "cycle":
+            loop: list = []
+            loop.append(loop)
+            self.loop = [loop, (env,)]
+
+    def _on_step(self) -> bool:
+        return True
+
+
+@pytest.mark.parametrize(
+    "where, path",
+    [
+        ("list", r"envs\[1\]="),
+        ("dict", r"store\['probe'\]\['eval'\]="),
+        ("object", r"helper\.env="),
+        ("partial", r"step\.func\.__self__="),
+        ("closure", r"step\.<closure env>="),
+        ("cycle", r"loop\[1\]\[0\]="),
+    ],
+)
+def test_callbacks_holding_an_env_in_containers_are_refused_before_anything_is_spent(tmp_path, where, path):
+    with pytest.raises(CallbackError, match=rf"Hoarder steps an env of its own \({path}.*not be charged"):
+        selector([sac()], tmp_path, callbacks=[Hoarder(where)])
+    run = selector([sac()], tmp_path / "second")
+    nested = CallbackList([CheckpointCallback(10, str(tmp_path)), {"box": [Hoarder(where)]}.get("box")[0]])
+    with pytest.raises(CallbackError, match=rf"Hoarder steps an env of its own \({path}"):
+        run.learn(2 * (TRAIN + EVAL), callback=nested)
+    assert run.ledger is None and not (tmp_path / "second" / "run" / "state.json").exists()
+    run.close()
+
+
+class Keeper(BaseCallback):
+    """Holds a callback in a dict (checked as a callback of its own) and harmless data, cycles included."""
+
+    def __init__(self, inner: BaseCallback) -> None:
+        super().__init__()
+        self.by_name = {"inner": inner}
+        self.data = {"values": np.zeros(3), "rows": [[1, 2.0, "x"]], "kind": float}
+        self.data["self"] = self.data
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def test_the_env_search_checks_callbacks_it_finds_and_accepts_harmless_data(tmp_path):
+    with pytest.raises(CallbackError, match=r"Hoarder steps an env of its own \(envs\[1\]="):
+        selector([sac()], tmp_path, callbacks=[Keeper(Hoarder("list"))])
+    run = selector([sac()], tmp_path / "second", callbacks=[Keeper(Steps())])
+    run.learn(2 * (TRAIN + EVAL))
+    keeper = run.callbacks["0_sac"][0]
+    assert keeper.n_calls == 2 * TRAIN and keeper.data["self"] is keeper.data  # copied, cycle and all
+    run.close()
 
 
 def test_env_stepping_callbacks_are_refused_before_anything_is_spent(tmp_path):

@@ -64,6 +64,7 @@ from sb3_active.online.manager import (
 from sb3_active.online.recording import record_curve_bank, record_lineage
 from sb3_active.selection.strategies import SelectionRule, make_rule
 from sb3_active.storage import atomic_write_bytes, atomic_write_json, read_json_file
+from sb3_active.threads import learn_threads
 
 __all__ = ["ActiveO2O", "LineageError", "RunDirError", "record_curve_bank", "record_lineage"]
 
@@ -154,7 +155,7 @@ class ActiveO2O:
     :param journal_every: the in-flight journal is rewritten every this many transitions (resume
         charges at most this many more lost transitions than were taken)
     :param callbacks: ``SelectionCallback`` s (run level) and SB3 ``BaseCallback`` s (copied per lineage,
-        applied to each of its iterations; see ``learn``'s ``callback``)
+        applied to each of its iterations, the copies in :attr:`callbacks`; see ``learn``'s ``callback``)
     :param rule_kwargs: further rule parameters (e.g. ``{"c": 2.0}`` for ``ucb``)
     :param charge_lost: when resuming an interrupted run, charge the interrupted iteration's
         transitions to the budget (they were real interactions); ``False`` reproduces the
@@ -554,21 +555,57 @@ class ActiveO2O:
     def learn(self, budget: int, progress_bar: bool = False, callback: Any = None) -> BaseAlgorithm:
         """Spend ``budget`` environment transitions (or resume spending them); return the selected policy.
 
+        Runs with one torch thread, and sets the previous count back afterwards, unless the program chose a
+        count itself (``sb3_active.set_torch_threads``, ``OMP_NUM_THREADS``, ``torch.set_num_threads``; see
+        ``sb3_active.threads``).
+
         :param budget: total transitions ``M`` (training + evaluation); the run plans
             ``N = budget // (train_steps + eval_steps)`` iterations. Bad budgets are refused
             before anything is spent.
         :param progress_bar: a tqdm bar over the budget
         :param callback: SB3 callback(s) as in ``model.learn`` (one, a list or a ``CallbackList``; run-level
             ``SelectionCallback`` s too), for this call: each lineage gets its own copy, applied to each of its
-            iterations, its save paths moved under ``<path>/<lineage>/``. A callback that stops training ends
-            that iteration early (what it took is charged; it is still evaluated); a callback stepping an env of
-            its own (``EvalCallback``) is refused before anything is spent (``sb3_active.callbacks.user``).
-            A mapping ``{lineage name: callback(s)}`` applies SB3 callbacks to those lineages only (what a
-            YAML experiment does with a candidate's zoo ``callback:`` key)
+            iterations, its save paths moved under ``<path>/<lineage>/``; the copies, which hold what the
+            callbacks gathered, are :attr:`callbacks` (the object given stays untouched). A callback that stops
+            training ends that iteration early (what it took is charged; it is still evaluated; a warning says
+            how much of the budget early stops left unspent); ``StopTrainingOnMaxEpisodes`` counts its episodes
+            per iteration. A callback stepping an env of its own (``EvalCallback``, any callback holding an env)
+            and ``StopTrainingOnRewardThreshold`` are refused before anything is spent
+            (``sb3_active.callbacks.user``). A mapping ``{lineage name: callback(s)}`` applies SB3 callbacks to
+            those lineages only (what a YAML experiment does with a candidate's zoo ``callback:`` key)
         :return: a fresh model holding the policy the rule returns (the best estimate, for most rules)
         """
-        self.manager.run(budget, progress_bar=progress_bar, callback=callback)
+        records_before = len(self.manager.history)
+        with learn_threads():
+            self.manager.run(budget, progress_bar=progress_bar, callback=callback)
+        self._warn_early_stops(self.manager.history[records_before:])
         return self.manager.load_policy(*self.manager.returned())
+
+    def _warn_early_stops(self, records: Sequence[Mapping[str, Any]]) -> None:
+        """Say so when callbacks that stopped iterations early left part of the budget unspent."""
+        stopped = [r for r in records if r.get("stopped_early")]
+        ledger = self.manager.ledger
+        if not stopped or ledger is None or ledger.spent >= ledger.budget:
+            return
+        short = sum(self.config["train_steps"] - int(r["train_transitions"]) for r in stopped)
+        warnings.warn(
+            f"a callback stopped {len(stopped)} of {len(records)} iterations early ({short} fine-tuning transitions "
+            f"fewer than planned; see history[k]['stopped_early']): the run ended with {ledger.budget - ledger.spent} "
+            f"of its {ledger.budget} budget transitions unspent (the run plans N iterations of train_steps="
+            f"{self.config['train_steps']} and does not spend what an early stop saves).",
+            stacklevel=2,
+        )
+
+    @property
+    def callbacks(self) -> dict[str, list[BaseCallback]]:
+        """The SB3 callbacks each lineage ran in the latest :meth:`learn` call: ``{lineage name: [its copies]}``,
+        in the order given (``ActiveO2O(callbacks=...)``'s, then ``learn(callback=...)``'s, then the lineage's
+        own from a mapping); empty lists before ``learn``. Each lineage runs its own deep copy of every callback
+        given, so what a callback gathers (counters, lists, its ``model``) is here, not in the object given."""
+        return {
+            lineage.name: list(copies)
+            for lineage, copies in zip(self.manager.lineages, self.manager.lineage_callbacks)
+        }
 
     # ------------------------------------------------------------------------------------- results
     @property

@@ -45,6 +45,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_active.callbacks.budget import BudgetCallback, BudgetLedger
 from sb3_active.callbacks.schedule import LineageProgressCallback
+from sb3_active.callbacks.user import start_iteration
 from sb3_active.errors import LineageError
 from sb3_active.offline import set_offline_data
 from sb3_active.online.checks import EnvFactory, make_checked_env, offline_data_of
@@ -268,6 +269,7 @@ class Lineage:
                 apply_rng(self.rng_state, model.action_space)
             self.train_env.seed(derive_seed(self.seed, self.index, KEY_TRAIN_RESET, self.iteration))
             model._last_obs = None  # a fresh, seeded episode: same start in memory and after a reload
+            start_iteration(callbacks)  # StopTrainingOnMaxEpisodes counts per iteration (callbacks.user)
             model.learn(
                 train_steps,
                 callback=[budget_callback, *extra, *callbacks],
