@@ -395,6 +395,9 @@ def test_evaluate_pretrained_live_equals_replay_and_logs_real_iteration_0_values
         mine = [h for h in history if h["lineage"] == i]
         assert [p.step for p in points] == [h["transitions_spent"] for h in mine]
         np.testing.assert_allclose([p.value for p in points], [h["value"] for h in mine], rtol=1e-6)
+        # π⁰'s measured value is also a series of its own (marked in the value chart), one point
+        (pretrained,) = acc.Scalars("selection/pretrained_value")
+        assert (pretrained.step, pretrained.value) == (mine[0]["transitions_spent"], pytest.approx(mine[0]["value"]))
     selector.close()
 
 

@@ -434,15 +434,28 @@ def test_tensorboard_layout_and_pretrained_values_read_back(tmp_path):
     layout = layout_pb2.Layout.FromString(proto.string_val[0])
     (category,) = [c for c in layout.category if c.title == LAYOUT_CATEGORY]
     assert not category.closed
-    charts = {chart.title: list(chart.multiline.tag) for chart in category.chart}
-    value_chart = next(tags for title, tags in charts.items() if title.startswith("value of every lineage"))
-    assert value_chart == [r"^selection/value$", r"^selection/best_value$"]
-    assert any(
-        tags == [r"^selection/chosen_lineage$", r"^selection/best_lineage$"] for tags in charts.values()
-    )
+    charts = [list(chart.multiline.tag) for chart in category.chart]
+    # first the result alone (one monotone curve: TensorBoard's outlier clipping cannot hide it behind the
+    # other lineages' values), then every lineage's values with π⁰ marked, then how often each was chosen
+    assert charts[:3] == [
+        [r"^selection/best_value$"],
+        [r"^selection/value$", r"^selection/pretrained_value$"],
+        [r"^selection/times_chosen$"],
+    ]
+    assert not any("chosen_lineage" in tag for tags in charts for tag in tags)  # an index that smoothing blurs
     scalars = set(manager.Tags()["scalars"])
     assert {"selection/best_value", "selection/chosen_lineage", "selection/best_lineage"} <= scalars
     assert manager.Scalars("selection/pseudo_value")[0].value == -1000.0
+    spent = [h["transitions_spent"] for h in run.history]
+    best = manager.Scalars("selection/best_value")
+    assert [e.step for e in best] == spent
+    np.testing.assert_allclose([e.value for e in best], [h["best_value"] for h in run.history], rtol=1e-6)
+    # one line of text per iteration names the lineage chosen and the best so far
+    lines = [e.tensor_proto.string_val[0].decode() for e in manager.Tensors("selection/choices/text_summary")]
+    assert len(lines) == len(run.history)
+    last = run.history[-1]
+    assert f"**{last['name']}** (lineage {last['lineage']}), its iteration {last['iteration']}" in lines[-1]
+    assert f"best so far {last['best_value']:.4g}: **{run.lineages[last['best_lineage']].name}**" in lines[-1]
     for i, lineage in enumerate(run.lineages):
         acc = EventAccumulator(str(tb / "selection" / lineage.dirname))
         acc.Reload()
@@ -452,6 +465,13 @@ def test_tensorboard_layout_and_pretrained_values_read_back(tmp_path):
         mine = [h for h in run.history if h["lineage"] == i]
         assert [e.step for e in events[1:]] == [h["transitions_spent"] for h in mine]
         np.testing.assert_allclose([e.value for e in events[1:]], [h["value"] for h in mine], rtol=1e-6)
+        # every lineage gets a point after every iteration: the iterations the run spent on it so far
+        chosen = acc.Scalars("selection/times_chosen")
+        assert [(e.step, e.value) for e in chosen] == [(0, 0)] + [
+            (h["transitions_spent"], sum(g["lineage"] == i for g in run.history[: k + 1]))
+            for k, h in enumerate(run.history)
+        ]
+        assert "selection/pretrained_value" not in acc.Tags()["scalars"]  # fta never evaluates π⁰
     run.close()
 
 

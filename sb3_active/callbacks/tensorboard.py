@@ -14,20 +14,36 @@ Layout under ``log_dir`` (x-axis of the ``selection``/``budget`` tags: transitio
                                                       v_R, the pseudo-estimate every forecast starts from
                                                       (the active rule never evaluates π⁰, SPEC §3); then
                                                       the estimate after each of its iterations
+                            selection/pretrained_value  π⁰'s measured value, once, where it was evaluated
+                                                      (``evaluate_pretrained=True``, the ``best`` rule): a
+                                                      series of its own, so π⁰ stands out in the value chart
+                            selection/times_chosen    how many iterations the run spent on the lineage so far,
+                                                      for every lineage after every iteration (the chosen
+                                                      one steps up: an integer staircase that TensorBoard's
+                                                      smoothing only rounds, unlike an index that jumps)
                             selection/forecast        forecast ṽ at each choice (finite ones only)
                             selection/forecast_scale  its scale s̃ (finite ones only)
                             selection/iteration       the lineage's iteration count after each of its iterations
-    manager/                selection/chosen_lineage  index of the lineage each iteration spent on
-                            selection/best_value      best estimate so far (v*)
-                            selection/best_lineage    index of the lineage holding it
+    manager/                selection/best_value      best estimate so far (v*): the result, a curve of its own
+                            selection/chosen_lineage  index of the lineage each iteration spent on
+                            selection/best_lineage    index of the lineage holding v*
                             selection/pseudo_value    v_R, at x = 0
+                            selection/choices         text, one line per iteration: the lineage chosen, its
+                                                      value, the best so far and where it is (Text tab)
                             budget/spent, budget/train, budget/eval, budget/lost
                             custom_scalars__config__  the custom-scalars layout (below)
 
 The run writes a TensorBoard *custom scalars* layout (the "Custom Scalars" tab, open by default):
-category ``sb3-active: selection`` holds one chart overlaying every lineage's ``selection/value``
-and the best value so far against transitions spent, beside it the chosen and the best lineage's
-index per iteration, every lineage's forecast, and the budget. Run names are stable
+category ``sb3-active: selection`` holds, first, the best value so far alone: one monotone curve whose
+value repeats from the iteration it is found on, so TensorBoard's default "ignore outliers in chart
+scaling" (it scales to the 5-95 % quantiles of the points plus 20 %) keeps it in view unless it was found
+in the run's last few iterations, where the other lineages' lower values no longer crowd it out; then every lineage's ``selection/value`` with π⁰'s ``selection/pretrained_value``
+marked where evaluated, how many iterations each lineage got (``selection/times_chosen``), every
+lineage's forecast, and the budget. The indices ``chosen_lineage``/``best_lineage`` stay in the
+Scalars tab (smoothing turns them into fractions); the ``selection/choices`` text names them.
+Outlier clipping and smoothing are settings of TensorBoard's UI, not of the data:
+``http://localhost:6006/#custom_scalars&_smoothingWeight=0`` opens the tab unsmoothed, and unticking
+"Ignore outliers in chart scaling" shows every point. Run names are stable
 (``selection/<lineage>``, no timestamps), so TensorBoard, which colours runs by name, keeps a
 lineage's colour from one run dir to the next as far as its palette allows.
 
@@ -70,16 +86,13 @@ def selection_layout() -> Any:
                 title=LAYOUT_CATEGORY,
                 closed=False,
                 chart=[
+                    chart("best value so far (v*), the result, vs transitions spent", r"^selection/best_value$"),
                     chart(
-                        "value of every lineage and best so far, vs transitions spent",
+                        "value of every lineage (π⁰: pretrained_value, where evaluated), vs transitions spent",
                         r"^selection/value$",
-                        r"^selection/best_value$",
+                        r"^selection/pretrained_value$",
                     ),
-                    chart(
-                        "chosen lineage and best lineage (index), vs transitions spent",
-                        r"^selection/chosen_lineage$",
-                        r"^selection/best_lineage$",
-                    ),
+                    chart("iterations spent on each lineage (the chosen one steps up)", r"^selection/times_chosen$"),
                     chart("forecast of every lineage at each choice", r"^selection/forecast$"),
                     chart("budget: transitions spent by kind", r"^budget/"),
                 ],
@@ -90,6 +103,25 @@ def selection_layout() -> Any:
 
 def _finite(x: Any) -> bool:
     return x is not None and math.isfinite(float(x))
+
+
+def _choice_line(run: SelectionRun, record: dict[str, Any], budget: dict[str, int]) -> str:
+    """One iteration in words (markdown): the lineage chosen, its value, the best so far."""
+    names = list(run.names)
+    what = f"π⁰ of **{record['name']}**" if int(record["iteration"]) == 0 else (
+        f"**{record['name']}** (lineage {record['lineage']}), its iteration {record['iteration']}"
+    )
+    line = f"step {record.get('step', '?')}: {what}: value {float(record['value']):.4g}"
+    if record.get("stopped_early"):
+        line += f" (stopped early after {record['train_transitions']} transitions)"
+    if _finite(record.get("best_value")):
+        best = int(record["best_lineage"])
+        line += (
+            f"; best so far {float(record['best_value']):.4g}: **{names[best]}** iteration {record['best_iteration']}"
+        )
+    ledger = run.ledger
+    total = "" if ledger is None else f"/{ledger.budget}"
+    return line + f"; spent {budget['spent']}{total}"
 
 
 def _layout_summary(layout: Any) -> Any:
@@ -165,6 +197,8 @@ class LineageTensorBoardCallback(SelectionCallback):
         pseudo = None if state is None else float(state.pseudo_value)
         if pseudo is not None:
             manager.add_scalar("selection/pseudo_value", pseudo, 0)
+        for lineage in run.lineages:  # the staircase of iterations spent starts at 0 for everyone
+            self._writer("selection", lineage.dirname).add_scalar("selection/times_chosen", 0, 0)
         if getattr(run, "evaluates_pretrained", False):
             # the run evaluates every π⁰ first (evaluate_pretrained): real values come with those records
             for writer in self._writers.values():
@@ -240,6 +274,14 @@ class LineageTensorBoardCallback(SelectionCallback):
         own = self._writer("selection", dirnames[record["lineage"]])
         own.add_scalar("selection/value", float(record["value"]), step_after)
         own.add_scalar("selection/iteration", int(record["iteration"]), step_after)
+        if int(record["iteration"]) == 0 and not record.get("fine_tuned", False):  # π⁰ itself was evaluated
+            own.add_scalar("selection/pretrained_value", float(record["value"]), step_after)
+        step = int(record["step"]) if "step" in record else len(run.history) - 1
+        chosen = [0] * len(dirnames)
+        for earlier in list(run.history)[: step + 1]:
+            chosen[int(earlier["lineage"])] += 1
+        for k, dirname in enumerate(dirnames):
+            self._writer("selection", dirname).add_scalar("selection/times_chosen", chosen[k], step_after)
         for k, (mean, scale) in enumerate(
             zip(record.get("forecast_mean") or [], record.get("forecast_scale") or [])
         ):
@@ -252,6 +294,7 @@ class LineageTensorBoardCallback(SelectionCallback):
         if _finite(record.get("best_value")):
             totals.add_scalar("selection/best_value", float(record["best_value"]), step_after)
             totals.add_scalar("selection/best_lineage", int(record["best_lineage"]), step_after)
+        totals.add_text("selection/choices", _choice_line(run, record, budget), step_after)
         totals.add_scalar("budget/spent", budget["spent"], step_after)
         for kind in ("train", "eval", "lost"):
             totals.add_scalar(f"budget/{kind}", budget[kind], step_after)
