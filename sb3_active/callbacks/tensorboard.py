@@ -34,18 +34,21 @@ Layout under ``log_dir`` (x-axis of the ``selection``/``budget`` tags: transitio
                             custom_scalars__config__  the custom-scalars layout (below)
 
 The run writes a TensorBoard *custom scalars* layout (the "Custom Scalars" tab, open by default):
-category ``sb3-active: selection`` holds, first, the best value so far alone: one monotone curve whose
-value repeats from the iteration it is found on, so TensorBoard's default "ignore outliers in chart
-scaling" (it scales to the 5-95 % quantiles of the points plus 20 %) keeps it in view unless it was found
-in the run's last few iterations, where the other lineages' lower values no longer crowd it out; then every lineage's ``selection/value`` with π⁰'s ``selection/pretrained_value``
-marked where evaluated, how many iterations each lineage got (``selection/times_chosen``), every
-lineage's forecast, and the budget. The indices ``chosen_lineage``/``best_lineage`` stay in the
-Scalars tab (smoothing turns them into fractions); the ``selection/choices`` text names them.
-Outlier clipping and smoothing are settings of TensorBoard's UI, not of the data:
-``http://localhost:6006/#custom_scalars&_smoothingWeight=0`` opens the tab unsmoothed, and unticking
-"Ignore outliers in chart scaling" shows every point. Run names are stable
-(``selection/<lineage>``, no timestamps), so TensorBoard, which colours runs by name, keeps a
-lineage's colour from one run dir to the next as far as its palette allows.
+category ``sb3-active: selection`` holds, first, the best value so far alone, then every lineage's
+``selection/value`` with π⁰'s ``selection/pretrained_value`` marked where evaluated, how many
+iterations each lineage got (``selection/times_chosen``), every lineage's forecast, and the budget.
+The indices ``chosen_lineage``/``best_lineage`` stay in the Scalars tab (smoothing turns them into
+fractions); the ``selection/choices`` text names them.
+
+Smoothing and outlier clipping are settings of TensorBoard's UI, not of the data. With the defaults
+(smoothing 0.6, "ignore outliers in chart scaling") a chart is scaled to the 5-95 % quantiles of its
+*smoothed* points, so a value that jumps in the last iterations runs off the top.
+``http://localhost:6006/#custom_scalars&_smoothingWeight=0`` opens the tab unsmoothed: the best-so-far
+curve, whose value repeats from the iteration it is found on and has no other lineage's values beside
+it, is then clipped only if its top came in the last one or two of many iterations; unticking "Ignore
+outliers in chart scaling" shows every point. Run names are stable (``selection/<lineage>``, no
+timestamps), so TensorBoard, which colours runs by name, keeps a lineage's colour from one run dir to
+the next as far as its palette allows.
 
 Resume. An iteration is committed to the run dir before its scalars are written, so a kill between
 the two leaves a record without points. ``manager/records_written.json`` counts the records written
