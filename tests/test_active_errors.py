@@ -57,21 +57,34 @@ def test_on_policy_model_is_refused(tmp_path):
         ActiveO2O([sac(), ppo], env=pendulum, run_dir=tmp_path)
 
 
-def test_learning_starts_beyond_the_first_iteration(tmp_path):
-    with pytest.raises(LineageError, match="learning_starts=1000 .* never train"):
-        ActiveO2O([sac(learning_starts=1000)], env=pendulum, train_steps=200, run_dir=tmp_path)
+def test_learning_starts_beyond_the_first_iteration_is_sb3s_warm_up_with_a_warning(tmp_path):
+    """learning_starts counts the lineage's online transitions over its whole life, as in SB3 (issue 21)."""
+    with pytest.warns(UserWarning, match=r"learning_starts=1000, so its first 1000 online transitions \(about 5 "):
+        selector = ActiveO2O([sac(learning_starts=1000)], env=pendulum, train_steps=200, run_dir=tmp_path)
+    selector.close()
 
 
 def test_train_freq_that_would_overshoot(tmp_path):
-    with pytest.raises(LineageError, match="train_freq"):
+    with pytest.raises(LineageError, match=r"train_freq=\(2, 'episode'\).*past the iteration's slice"):
         ActiveO2O(
-            [TD3("MlpPolicy", pendulum(), train_freq=(1, "episode"), learning_starts=0)],
+            [TD3("MlpPolicy", pendulum(), train_freq=(2, "episode"), learning_starts=0)],
             env=pendulum,
             train_steps=100,
             run_dir=tmp_path,
         )
     with pytest.raises(LineageError, match="train_freq"):
         ActiveO2O([sac(train_freq=3)], env=pendulum, train_steps=100, run_dir=tmp_path)
+
+
+def test_offline_algorithm_without_offline_data_is_refused_at_construction(tmp_path):
+    """A TD3BC fine-tuning on its offline data but given none: refused before v_R is measured (issue 21)."""
+    from sb3_active.offline import TD3BC
+
+    model = TD3BC("MlpPolicy", pendulum(), policy_kwargs={"net_arch": [8]}, batch_size=16)
+    with pytest.raises(LineageError, match=r"lineage '0_td3bc' .*offline_sampling='union' but has no offline data"):
+        ActiveO2O([model], env=pendulum, train_steps=50, eval_steps=50, run_dir=tmp_path)
+    _nothing_spent(tmp_path)
+    assert not (tmp_path / "pseudo_value.json").exists()
 
 
 def test_multi_env_models_and_factories_are_refused(tmp_path):

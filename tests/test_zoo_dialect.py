@@ -17,6 +17,7 @@ from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckA
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from torch import nn
 
+from sb3_active.callbacks import SelectionCallback
 from sb3_active.experiments.zoo import (
     ConfigError,
     ConfigWarning,
@@ -214,3 +215,106 @@ def test_allowed_keys_are_real_hyperparameters(tmp_path: Path):
     for internal in ("sde_support", "monitor_wrapper"):
         with pytest.raises(ConfigError, match="not a hyperparameter of td3bc"):
             load_pasted(tmp_path, f"    - algo: td3bc\n      hyperparams: {{{internal}: true}}")
+
+
+# ------------------------------------------------------------------ learning_starts and train_freq in episodes (issue 21)
+def test_learning_starts_and_episode_train_freq_entries_pass_the_online_checks(tmp_path: Path):
+    """td3.yml's HalfCheetah-v4 (learning_starts 10000: the README's example) and ddpg.yml's HumanoidBulletEnv-v0
+    (train_freq [1, "episode"], gradient_steps -1) with train_steps 300: accepted by the online stage's checks,
+    learning_starts with a warning that it is SB3's warm-up over the lineage's online life."""
+    from sb3_active.online.checks import check_model
+
+    candidates = paste("td3", zoo_entry("td3", "HalfCheetah-v4"), zoo_entry("ddpg", "HumanoidBulletEnv-v0"))
+    path = tmp_path / "zoo.yml"
+    path.write_text(EXPERIMENT.format(env_id="Pendulum-v1", candidates=candidates).replace("train_steps: 100", "train_steps: 300"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConfigWarning)
+        config = load_config(path)
+    env = gym.make("Pendulum-v1")
+    for spec in config.candidates:
+        model = build_model(spec, env, seed=0, device="cpu")
+        with pytest.warns(UserWarning, match=r"learning_starts=10000, so its first 10000 online transitions \(about 34 "):
+            check_model(model, spec.name, config.train_steps, env)
+    env.close()
+
+
+def _short_pendulum() -> gym.Env:
+    return gym.make("Pendulum-v1", max_episode_steps=50)
+
+
+class _StopAfter(SelectionCallback):
+    """Stops the run (as a kill would) after ``n`` committed iterations: between two iterations."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def on_iteration_end(self, run, record) -> None:
+        if len(run.history) >= self.n:
+            raise KeyboardInterrupt
+
+
+def test_episode_train_freq_and_learning_starts_fine_tune_exactly_live_replay_and_resume(tmp_path: Path):
+    """The pasted entries fine-tune online: train_freq [1, "episode"] trains after every episode and after the
+    iteration's last transition (which ends its episode), each iteration takes exactly train_steps; iterations
+    before learning_starts collect without gradient steps (charged). Live == replay, and a run stopped between
+    iterations resumes to the same run."""
+    from sb3_active import ActiveO2O
+    from sb3_active.online.recording import record_curve_bank
+    from sb3_active.selection.bank import replay
+
+    train, evaluation, n, seed = 70, 50, 4, 3
+    budget = n * (train + evaluation)
+    candidates = paste("td3", zoo_entry("td3", "HalfCheetah-v4"), zoo_entry("ddpg", "HumanoidBulletEnv-v0"))
+    path = tmp_path / "zoo.yml"
+    path.write_text(EXPERIMENT.format(env_id="Pendulum-v1", candidates=candidates))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConfigWarning)
+        specs = load_config(path).candidates
+
+    def models() -> dict:
+        out = {}
+        for i, spec in enumerate(specs):
+            model = build_model(spec, _short_pendulum(), seed=i, device="cpu")
+            model.learning_starts = 100  # the entries' 10000, scaled to a tiny budget: SB3's meaning either way
+            out[f"c{i}"] = model
+        return out
+
+    def selector(run_dir: Path, **kwargs) -> ActiveO2O:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return ActiveO2O(
+                models(), env=_short_pendulum, train_steps=train, eval_steps=evaluation, run_dir=run_dir, seed=seed,
+                pseudo_value=-1200.0, **kwargs,
+            )
+
+    bank_models = models()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the learning_starts warning, tested above
+        bank = record_curve_bank(
+            bank_models, _short_pendulum, n_iterations=n, train_steps=train, eval_steps=evaluation, seed=seed,
+            pseudo_value=-1200.0,
+        )
+    assert bank_models["c1"].train_freq.unit.value == "episode" and bank_models["c1"].gradient_steps == -1
+    assert all(model.num_timesteps == n * train for model in bank_models.values())
+    # c0 (train_freq 1, gradient_steps 1): one gradient step per transition after the first 100
+    assert bank_models["c0"]._n_updates == n * train - 100
+    # c1 (an episode per rollout, gradient_steps -1): after each episode ending past learning_starts, as many steps
+    # as the episode had: iterations 2-4 each a 50-step episode and a 20-step one cut by the iteration's end
+    assert bank_models["c1"]._n_updates == 3 * (50 + 20)
+    live = selector(tmp_path / "live")
+    live.learn(budget)
+    outcome = replay("active", bank, seed=seed)
+    assert [h["lineage"] for h in live.history] == outcome.choices
+    assert [h["value"] for h in live.history] == [bank.values[h["lineage"], h["iteration"]] for h in live.history]
+    assert all(h["train_transitions"] == train for h in live.history)
+    assert live.ledger.total("train") == n * train
+    live.close()
+
+    stopped = selector(tmp_path / "stopped", callbacks=[_StopAfter(2)])
+    with pytest.raises(KeyboardInterrupt):
+        stopped.learn(budget)
+    stopped.close()
+    resumed = ActiveO2O.load(tmp_path / "stopped")
+    resumed.learn(budget)
+    assert [(h["lineage"], h["value"]) for h in resumed.history] == [(h["lineage"], h["value"]) for h in live.history]
+    resumed.close()

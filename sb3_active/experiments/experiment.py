@@ -193,8 +193,8 @@ def validate_candidates(config: ExperimentConfig, data: Any) -> None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             model = build_model(candidate, env, seed=0, device="cpu")
+            pretrain(model, data, 1, progress_bar=False)  # attaches the data the online checks look for
             check_model(model, candidate.name, config.train_steps, env)
-            pretrain(model, data, 1, progress_bar=False)
 
     try:
         with isolated_rng():

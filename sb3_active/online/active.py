@@ -292,7 +292,7 @@ class ActiveO2O:
         try:
             for name, model in zip(names, items):
                 check_model(model, name, train_steps, probe)
-                check_model(model, name, train_steps, eval_probe)
+                check_model(model, name, train_steps, eval_probe, warn=False)
             protocol.cost_bound(eval_probe)
             limit = max_episode_steps(eval_probe)
             if protocol.eval_episodes is None and limit is not None and protocol.eval_steps < limit:

@@ -176,8 +176,12 @@ def lineage_names(
     return names, items
 
 
-def check_model(model: Any, name: str, train_steps: int, env: gym.Env) -> None:
-    """Refuse, with one clear error, a model the online stage cannot fine-tune on ``env``."""
+def check_model(model: Any, name: str, train_steps: int, env: gym.Env, warn: bool = True) -> None:
+    """Refuse, with one clear error, a model the online stage cannot fine-tune on ``env``.
+
+    :param warn: warn about settings that work but are unusual for a pretrained model (``learning_starts``);
+        ``False`` when the same model is checked again (against the evaluation env)
+    """
     if not isinstance(model, BaseAlgorithm):
         raise LineageError(f"lineage '{name}' is a {type(model).__name__}, not a stable-baselines3 model.")
     if not isinstance(model, OffPolicyAlgorithm):
@@ -200,23 +204,39 @@ def check_model(model: Any, name: str, train_steps: int, env: gym.Env) -> None:
                 f"lineage '{name}': the model's {label} space {own} differs from the env's {theirs}. "
                 "Fix: fine-tune on the env the model was trained for (the dataset's env, with the same wrappers)."
             )
+    sampling = getattr(model, "offline_sampling", None)
+    if sampling is not None and sampling != "online" and offline_data_of(model) is None:
+        raise LineageError(
+            f"lineage '{name}' is a {type(model).__name__} that fine-tunes with offline_sampling='{sampling}' but "
+            "has no offline data attached; nothing was spent. Fix: pretrain it on the data "
+            "(sb3_active.offline.pretrain), or attach it with sb3_active.offline.set_offline_data(model, data) "
+            "(needed again after Model.load), or create it with offline_sampling='online'."
+        )
     freq = model.train_freq
-    if freq.unit != TrainFrequencyUnit.STEP or train_steps % freq.frequency != 0:
+    if freq.unit == TrainFrequencyUnit.EPISODE:
+        if freq.frequency != 1:
+            raise LineageError(
+                f"lineage '{name}' has train_freq=({freq.frequency}, 'episode'): an iteration ends after train_steps="
+                f"{train_steps} transitions, which ends its episode, and SB3 would then go on collecting until "
+                f"{freq.frequency} episodes end, past the iteration's slice. Fix: train_freq=(1, 'episode') (train "
+                "after every episode, the iteration's last transition ending one), or (k, 'step') with k dividing "
+                "train_steps."
+            )
+    elif train_steps % freq.frequency != 0:
         raise LineageError(
             f"lineage '{name}' has train_freq={freq.frequency} {freq.unit.value}(s); an iteration of train_steps="
-            f"{train_steps} would overshoot its slice. Fix: use train_freq=(k, 'step') with k dividing train_steps."
+            f"{train_steps} would overshoot its slice. Fix: use train_freq=(k, 'step') with k dividing train_steps, "
+            "or (1, 'episode')."
         )
-    if model.num_timesteps + train_steps <= model.learning_starts:
-        raise LineageError(
-            f"lineage '{name}': learning_starts={model.learning_starts} but an iteration has train_steps="
-            f"{train_steps}, so the first iteration would take random actions and never train "
-            f"(π¹ would be π⁰). Fix: set model.learning_starts = 0 for a pretrained model, or raise train_steps."
-        )
-    if model.learning_starts > model.num_timesteps:
+    if warn and model.learning_starts > model.num_timesteps:
+        # SB3's meaning, over the lineage's online life (num_timesteps carries over from one iteration to the
+        # next): the iterations before it collect with random actions and take no gradient step, charged
+        warm_up = model.learning_starts - model.num_timesteps
         warnings.warn(
-            f"lineage '{name}': learning_starts={model.learning_starts}, so its first "
-            f"{model.learning_starts - model.num_timesteps} online transitions take uniformly random actions "
-            "(SB3's warm-up). For a pretrained model set learning_starts=0.",
+            f"lineage '{name}': learning_starts={model.learning_starts}, so its first {warm_up} online transitions "
+            f"(about {-(-warm_up // train_steps)} iteration(s) of train_steps={train_steps}) take uniformly random "
+            "actions and no gradient step (SB3's warm-up, counted over the lineage's whole online life), all "
+            "charged to the budget. For a pretrained model set learning_starts=0.",
             stacklevel=3,
         )
     if getattr(model, "_vec_normalize_env", None) is not None:

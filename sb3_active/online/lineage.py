@@ -16,6 +16,12 @@ iterations run:
   ``(seed, lineage, iteration)``, so an iteration resumed from disk starts exactly
   like one run in memory (an episode cut by the iteration boundary is truncated,
   never marked terminal: its last transition keeps its real next observation);
+  with ``train_freq=(1, "episode")`` the cut is an episode end SB3 sees
+  (:class:`IterationBoundary`), so SB3 trains after it as after every episode and
+  the iteration takes exactly ``train_steps`` transitions;
+* ``learning_starts`` keeps SB3's meaning over the lineage's whole online life:
+  ``num_timesteps`` carries over from one iteration to the next, so the iterations
+  before it collect (random actions, charged) without gradient steps;
 * every evaluation runs in its own RNG context, seeded from
   ``(seed, lineage, iteration)``: evaluating π⁰ for a curve bank, or not, leaves
   the lineage's training streams untouched.
@@ -41,6 +47,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.type_aliases import TrainFrequencyUnit
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_active.callbacks.budget import BudgetCallback, BudgetLedger
@@ -173,6 +180,36 @@ def check_replay_buffer(model: Any, name: str) -> None:
         )
 
 
+class IterationBoundary(gym.Wrapper):
+    """Truncates the training episode at an iteration's last transition (``train_freq`` in episodes).
+
+    SB3 collects a rollout of ``(1, "episode")`` until an episode ends, past any transition count.
+    The lineage sets :attr:`steps_left` to the iteration's ``train_steps`` before each ``learn``:
+    the step that reaches it ends the episode as truncated (never terminal: the transition keeps
+    its real next observation and bootstraps), so SB3 trains after it, as after every episode, and
+    ``learn`` ends with the iteration's slice.
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        #: transitions left in the current iteration (``None``: no boundary)
+        self.steps_left: int | None = None
+
+    def step(self, action: Any) -> Any:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if self.steps_left is not None:
+            self.steps_left -= 1
+            if self.steps_left <= 0:
+                truncated = truncated or not terminated
+        return obs, reward, terminated, truncated, info
+
+
+def trains_per_episode(model: Any) -> bool:
+    """Whether the model's ``train_freq`` counts episodes (SB3's ``(n, "episode")``)."""
+    freq = getattr(model, "train_freq", None)
+    return getattr(freq, "unit", None) == TrainFrequencyUnit.EPISODE
+
+
 def safe_dirname(index: int, name: str) -> str:
     """A folder name for lineage ``name``: the name itself if it is file-system safe, else ``<index>_<safe>``."""
     safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name)[:60]
@@ -234,7 +271,16 @@ class Lineage:
         self.pretrain_steps = int(getattr(model, "n_pretrain_steps", 0) or 0)
         #: whether a callback stopped the last iteration before its train_steps
         self.stopped_early = False
-        self.train_env = DummyVecEnv([lambda: Monitor(make_checked_env(env_factory, "env"))])
+        #: the training env's episode cut at each iteration's end (``train_freq`` in episodes), else ``None``
+        self.boundary: IterationBoundary | None = None
+
+        def make_train_env() -> gym.Env:
+            env = make_checked_env(env_factory, "env")
+            if trains_per_episode(model):
+                env = self.boundary = IterationBoundary(env)
+            return Monitor(env)
+
+        self.train_env = DummyVecEnv([make_train_env])
         self.eval_env = make_checked_env(eval_env_factory, "eval_env")
         self.model.set_env(self.train_env)
         self._true_eval_env: gym.Env | None = None
@@ -268,6 +314,8 @@ class Lineage:
                 apply_rng(self.rng_state, model.action_space)
             self.train_env.seed(derive_seed(self.seed, self.index, KEY_TRAIN_RESET, self.iteration))
             model._last_obs = None  # a fresh, seeded episode: same start in memory and after a reload
+            if self.boundary is not None:
+                self.boundary.steps_left = train_steps
             model.learn(
                 train_steps,
                 callback=[budget_callback, *extra, *callbacks],
@@ -279,6 +327,8 @@ class Lineage:
                 progress_bar=False,
             )
             self.rng_state = capture_rng(model.action_space)
+            if self.boundary is not None:
+                self.boundary.steps_left = None
         # SB3 dumps its logs only at the end of every log_interval-th episode, which an iteration shorter than
         # that never reaches: dump what this iteration recorded (train/*), one point per iteration at least
         logger = getattr(model, "_logger", None)
@@ -288,7 +338,7 @@ class Lineage:
         if not 0 < taken <= train_steps:
             raise RuntimeError(
                 f"lineage '{self.name}' took {taken} transitions in an iteration of {train_steps}; "
-                "this is a bug (n_envs must be 1 and train_freq must divide train_steps)."
+                "this is a bug (n_envs must be 1, and train_freq (k, 'step') with k dividing train_steps or (1, 'episode'))."
             )
         self.stopped_early = taken < train_steps
         self.iteration += 1
