@@ -15,6 +15,7 @@ from typing import NoReturn
 __all__ = [
     "CommandParser",
     "add_no_progress",
+    "directory",
     "env_id",
     "integer_at_least",
     "nonnegative_float",
@@ -64,6 +65,16 @@ def nonnegative_float(text: str) -> float:
     if not value >= 0 or value == float("inf"):
         raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
     return value
+
+
+def directory(text: str) -> str:
+    """An argparse ``type``: a folder path, new or existing (not an existing file, nor under one)."""
+    from sb3_active.locking import directory_problem
+
+    problem = directory_problem(text)
+    if problem is not None:
+        raise argparse.ArgumentTypeError(f"{problem}; give a folder path (new or existing)")
+    return text
 
 
 def env_id(text: str) -> str:

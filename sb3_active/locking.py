@@ -30,9 +30,17 @@ import time
 from pathlib import Path
 from typing import Any, Self
 
-from sb3_active.errors import RunDirLockedError
+from sb3_active.errors import RunDirError, RunDirLockedError
 
-__all__ = ["LOCK_FILE", "RunDirLock", "RunDirLockedError", "lock_run_dir", "pid_alive", "remove_stale_temp_files"]
+__all__ = [
+    "LOCK_FILE",
+    "RunDirLock",
+    "RunDirLockedError",
+    "directory_problem",
+    "lock_run_dir",
+    "pid_alive",
+    "remove_stale_temp_files",
+]
 
 LOCK_FILE = ".lock"
 _TEMP = re.compile(r"^\..+\.tmp-(\d+)$")
@@ -146,12 +154,27 @@ class RunDirLock:
         self.release()
 
 
+def directory_problem(path: str | os.PathLike[str]) -> str | None:
+    """Why ``path`` cannot be (or become) a folder: it, or a folder above it, is an existing file; else ``None``."""
+    path = Path(path)
+    for part in (path, *path.parents):
+        if part.exists() or part.is_symlink():
+            if part.is_dir():
+                return None
+            which = "is" if part == path else f"is under '{part}', which is"
+            return f"'{path}' {which} an existing file, not a folder"
+    return None
+
+
 def lock_run_dir(run_dir: str | os.PathLike[str], what: str = "sb3-active") -> RunDirLock:
     """Take ``run_dir``'s exclusive lock (creating the folder), or fail at once.
 
     :param what: who takes it, for the message of a refused second process
     :raises RunDirLockedError: another live process holds it (the message names its PID)
     """
+    problem = directory_problem(run_dir)
+    if problem is not None:
+        raise RunDirError(f"run directory {problem}; nothing was done. Fix: give a folder path (new or existing).")
     run_dir = Path(run_dir).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     key = str(run_dir)

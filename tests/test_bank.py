@@ -65,7 +65,7 @@ def test_load_errors(tmp_path) -> None:
     with pytest.raises(FileNotFoundError, match="no curve bank"):
         CurveBank.load(tmp_path / "missing.json")
     (tmp_path / "bad.json").write_text("{not json")
-    with pytest.raises(ValueError, match="not valid JSON"):
+    with pytest.raises(ValueError, match="a curve bank.*cannot be read as JSON"):
         CurveBank.load(tmp_path / "bad.json")
     (tmp_path / "other.json").write_text(json.dumps({"hello": 1}))
     with pytest.raises(ValueError, match="not an sb3-active curve bank"):

@@ -53,8 +53,10 @@ def tiny(tmp_path_factory):
         ("batch_size: 32", "policy: NoSuchPolicy", r"candidate 'iql'.*key 'policy' = 'NoSuchPolicy'"),
         ('"dict(net_arch=[16, 16])"', '"dict(net_arch=[16, -3])"', r"candidate 'td3bc'.*key 'policy_kwargs'"),
         ("learning_starts: 0", "learning_starts: 0\n        train_freq: 7", r"candidate 'td3bc'.*train_freq=7"),
-        ("learning_starts: 0", "learning_starts: 500", r"candidate 'td3bc'.*learning_starts=500"),
-        ("  seeds: [0, 1]", "  seeds: [0, 1]\n  device: gpu", r"key 'tiny.device': 'gpu' is not a torch device"),
+        ("learning_starts: 0", "learning_starts: 0\n        train_freq: [2, episode]",
+         r"candidate 'td3bc'.*train_freq=\(2, 'episode'\)"),
+        # (learning_starts past the first iteration is SB3's warm-up now; a bad device is refused at load time:
+        # tests/test_zoo_values.py)
     ],
 )
 def test_bad_values_are_refused_naming_candidate_and_key_before_anything_is_trained(tiny, tmp_path, old, new,

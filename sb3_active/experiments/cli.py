@@ -18,7 +18,7 @@ import os
 import sys
 from collections.abc import Sequence
 
-from sb3_active.arguments import CommandParser, add_no_progress, nonnegative_int, positive_int
+from sb3_active.arguments import CommandParser, add_no_progress, directory, nonnegative_int, positive_int
 
 __all__ = ["build_parser", "main"]
 
@@ -41,6 +41,7 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("-n", "--name", default=None, help="experiment to run when the file holds several")
     p.add_argument(
         "--run-dir",
+        type=directory,
         default="runs",
         help="root of the run directories; seed s of experiment NAME goes to RUN_DIR/NAME/seed_s (default: runs)",
     )
@@ -210,7 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"rules to replay (default: all of them: {' '.join(RULES)})",
     )
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="replay seeds of the rules' RNG (default: 0 1 2 3 4)")
-    p.add_argument("--out", default=None, help="output folder (default: the bank's folder)")
+    p.add_argument("--out", type=directory, default=None, help="output folder (default: the bank's folder)")
     p.set_defaults(func=_replay)
 
     from sb3_active.data.cli import add_data_commands
@@ -225,7 +226,9 @@ def build_parser() -> argparse.ArgumentParser:
             "unless --overwrite)."
         ),
     )
-    p.add_argument("--out", default=None, metavar="DIR", help="folder to write the configs to (created if missing)")
+    p.add_argument(
+        "--out", type=directory, default=None, metavar="DIR", help="folder to write the configs to (created if missing)"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace files of the same name in DIR")
     p.set_defaults(func=_configs)
 
@@ -369,6 +372,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 2
+    if getattr(args, "ray_address", None) is not None and args.backend != "ray":
+        CommandParser(prog=f"{parser.prog} {args.command}").error(
+            f"argument --ray-address: only used with --backend ray, got --backend {args.backend}; "
+            "add --backend ray, or drop --ray-address"
+        )
     if args.command in _TORCH_COMMANDS:
         from sb3_active.threads import set_torch_threads
 

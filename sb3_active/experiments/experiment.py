@@ -28,6 +28,7 @@ from sb3_active.experiments.zoo import (
     algorithm_registry,
     build_callbacks,
     build_model,
+    device_problem,
     resolve_env_wrappers,
 )
 
@@ -165,28 +166,24 @@ def validate_candidates(config: ExperimentConfig, data: Any) -> None:
 
     Each candidate is built on the dataset's env on the CPU, takes one offline gradient step (a
     wrong batch size or learning rate fails there, not in a worker after the others trained), and
-    passes the online stage's checks (``train_freq``, ``learning_starts`` against ``train_steps``).
+    passes the online stage's checks (``train_freq`` against ``train_steps``, offline data attached).
     A failure names the candidate and, when removing one hyperparameter makes it build, that key.
 
     :raises ConfigError: naming the config file, the candidate, the key and the cause
     """
     import warnings
 
-    import torch as th
-
     from sb3_active.errors import LineageError
     from sb3_active.offline import pretrain
     from sb3_active.online.checks import check_model
     from sb3_active.online.rng import isolated_rng
 
-    try:
-        if config.device != "auto":
-            th.device(config.device)
-    except (RuntimeError, TypeError, ValueError) as exc:
+    problem = device_problem(config.device)  # load_config checked it; a config built in Python is checked here
+    if problem is not None:
         raise ConfigError(
-            f"{config.path}: key '{config.name}.device': {config.device!r} is not a torch device ({exc}). "
-            "Allowed: auto, cpu, cuda, cuda:<n>, mps"
-        ) from None
+            f"{config.path}: key '{config.name}.device': {problem}. "
+            "Allowed: auto, cpu, cuda, cuda:<n> of a device this machine has, mps"
+        )
     env = data.make_env(eval=False)
 
     def attempt(candidate: CandidateSpec) -> None:

@@ -524,6 +524,44 @@ _MULTIPLIER = re.compile(r"^x([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)$")
 _LINEAR = re.compile(r"^lin_([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)$")
 
 
+#: the largest seed numpy's ``np.random.seed`` (and so SB3's ``set_random_seed``) takes
+MAX_SEED = 2**32 - 1
+
+
+def _is_integral(value: Any) -> bool:
+    """``value`` is a whole number (an ``int``, or a finite ``float`` without fraction; not a ``bool``)."""
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, int):
+        return True
+    return isinstance(value, float) and value.is_integer()
+
+
+def device_problem(device: str) -> str | None:
+    """Why the torch ``device`` cannot be used on this machine, or ``None`` (``"auto"``: always usable).
+
+    A CUDA or MPS device that this machine does not have is refused: SB3 would fall back to the CPU without a
+    word, and a run would train on another device than the config says.
+    """
+    if device == "auto":
+        return None
+    import torch as th
+
+    try:
+        dev = th.device(device)
+    except (RuntimeError, TypeError, ValueError) as exc:
+        return f"{device!r} is not a torch device ({exc})"
+    if dev.type == "cuda":
+        count = th.cuda.device_count() if th.cuda.is_available() else 0
+        if count == 0:
+            return f"{device!r}: this machine has no CUDA device (SB3 would silently fall back to the CPU)"
+        if dev.index is not None and dev.index >= count:
+            return f"{device!r}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}"
+    elif dev.type == "mps" and not th.backends.mps.is_available():
+        return f"{device!r}: MPS is not available on this machine (SB3 would silently fall back to the CPU)"
+    return None
+
+
 class _Validator:
     def __init__(self, path: str, experiment: str) -> None:
         self.path = path
@@ -541,18 +579,37 @@ class _Validator:
             where = f"{key}.{extra[0]}" if key else str(extra[0])
             raise self.error(where, "unknown key", ", ".join(allowed))
 
-    def integer(self, key: str, value: Any, minimum: int = 0) -> int:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or float(value) != int(value):
-            raise self.error(key, f"must be an integer (write !!float 1e6 for 1e6), got {value!r}")
+    def integer(self, key: str, value: Any, minimum: int = 0, maximum: int | None = None, why: str = "") -> int:
+        """A whole number in ``[minimum, maximum]`` (``why``: the reason for the maximum, for the message)."""
+        if not _is_integral(value):
+            finite = "a finite integer" if isinstance(value, float) and not math.isfinite(value) else "an integer"
+            raise self.error(key, f"must be {finite} (write !!float 1e6 for 1e6), got {value!r}")
         value = int(value)
         if value < minimum:
             raise self.error(key, f"must be >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise self.error(key, f"must be <= {maximum}{f' ({why})' if why else ''}, got {value}")
         return value
 
-    def number(self, key: str, value: Any) -> float:
+    def number(self, key: str, value: Any, minimum: float | None = None) -> float:
+        """A finite number (``.nan``, ``.inf`` and ``1e400`` refused), ``>= minimum`` if given."""
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(key, f"must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise self.error(key, f"must be a finite number, got {value!r}")
+        if minimum is not None and value < minimum:
+            raise self.error(key, f"must be >= {minimum:g}, got {value!r}")
         return float(value)
+
+    def seed(self, key: str, value: Any, n_candidates: int | None = None) -> int:
+        """A seed: an integer in ``[0, 2**32 - 1]`` (numpy's and SB3's seeds); an experiment seed (``n_candidates``
+        given) such that the candidates' model seeds ``1000 * seed + index`` fit too."""
+        if n_candidates is None:
+            return self.integer(key, value, maximum=MAX_SEED, why="numpy and SB3 take seeds below 2**32")
+        return self.integer(
+            key, value, maximum=(MAX_SEED - (n_candidates - 1)) // 1000,
+            why=f"the model seeds 1000 * seed + index of its {n_candidates} candidate(s) must be below 2**32",
+        )
 
     def boolean(self, key: str, value: Any) -> bool:
         if not isinstance(value, bool):
@@ -828,7 +885,8 @@ def _check_hyperparam_value(v: _Validator, key: str, name: str, value: Any, cls:
             raise v.error(key, f"{cls.__name__} takes no action noise")
         return value
     if name == "noise_std":
-        return v.number(key, value)
+        _check_range(v, key, name, v.number(key, value))
+        return value
     if name == "train_freq":
         if isinstance(value, (list, tuple)):
             if (
@@ -895,15 +953,15 @@ def _check_range(v: _Validator, key: str, name: str, value: Any) -> None:
     if value is None:
         return
     if kind == "integer":
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or float(value) != int(value):
-            raise v.error(key, f"{name} must be an integer, got {value!r}")
+        if not _is_integral(value):
+            raise v.error(key, f"{name} must be a finite integer, got {value!r}")
     elif isinstance(value, bool) or not isinstance(value, (int, float)):
         allowed = f" (or {', '.join(words)})" if words else ""
         raise v.error(key, f"{name} must be a number{allowed}, got {value!r}")
     x = float(value)
     below = low is not None and (x < low or (x == low and not low_in))
     above = high is not None and (x > high or (x == high and not high_in))
-    if below or above or math.isnan(x):
+    if below or above or not math.isfinite(x):
         lo = "-inf" if low is None else f"{low:g}"
         hi = "inf" if high is None else f"{high:g}"
         interval = f"{'[' if low_in else '('}{lo}, {hi}{']' if high_in else ')'}"
@@ -1106,9 +1164,9 @@ def _parse_dataset(v: _Validator, raw: Any) -> DatasetSpec:
         recipe = CollectRecipe(
             policy=policy,
             n_steps=v.integer("dataset.collect.n_steps", c["n_steps"], minimum=1),
-            seed=v.integer("dataset.collect.seed", c.get("seed", 0)),
+            seed=v.seed("dataset.collect.seed", c.get("seed", 0)),
             deterministic=v.boolean("dataset.collect.deterministic", c.get("deterministic", False)),
-            action_noise=v.number("dataset.collect.action_noise", c.get("action_noise", 0.0)),
+            action_noise=v.number("dataset.collect.action_noise", c.get("action_noise", 0.0), minimum=0.0),
             train=train,
         )
     return DatasetSpec(id=dataset_id, collect=recipe, download=download)
@@ -1211,16 +1269,19 @@ def _parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type])
         seeds_raw = [seeds_raw]
     if not isinstance(seeds_raw, list) or not seeds_raw:
         raise v.error("seeds", f"must be a non-empty list of integers, got {seeds_raw!r}")
-    seeds = tuple(v.integer(f"seeds[{i}]", s) for i, s in enumerate(seeds_raw))
+    seeds = tuple(v.seed(f"seeds[{i}]", s, n_candidates=len(candidates)) for i, s in enumerate(seeds_raw))
     if len(set(seeds)) != len(seeds):
         raise v.error("seeds", f"contains duplicates: {list(seeds)}")
     fixed_reset_seed = raw.get("fixed_reset_seed", 0)
     if fixed_reset_seed is not None:
-        fixed_reset_seed = v.integer("fixed_reset_seed", fixed_reset_seed)
+        fixed_reset_seed = v.seed("fixed_reset_seed", fixed_reset_seed)
     pseudo_value = raw.get("pseudo_value")
     if pseudo_value is not None:
         pseudo_value = v.number("pseudo_value", pseudo_value)
     device = v.string("device", raw.get("device", "auto"))
+    problem = device_problem(device)
+    if problem is not None:
+        raise v.error("device", problem, "auto, cpu, cuda, cuda:<n> of a device this machine has, mps")
     evaluate_pretrained = v.boolean("evaluate_pretrained", raw.get("evaluate_pretrained", False))
     config = ExperimentConfig(
         name=name,

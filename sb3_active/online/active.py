@@ -20,11 +20,13 @@ training or evaluation, is charged to one budget; the loop, persistence and resu
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 import warnings
 import weakref
 from collections.abc import Mapping, Sequence
+from numbers import Real
 from pathlib import Path
 from typing import Any
 
@@ -62,7 +64,7 @@ from sb3_active.online.manager import (
     run_progress,
 )
 from sb3_active.online.recording import record_curve_bank, record_lineage
-from sb3_active.selection.strategies import SelectionRule, make_rule
+from sb3_active.selection.strategies import SelectionRule, is_whole_number, make_rule
 from sb3_active.storage import atomic_write_bytes, atomic_write_json, read_json_file
 
 __all__ = ["ActiveO2O", "LineageError", "RunDirError", "record_curve_bank", "record_lineage"]
@@ -77,6 +79,28 @@ def _build_rule(
     if window is not None:
         params["window"] = window
     return make_rule(rule, **params)  # the selection core builds and checks it (an instance: no params)
+
+
+def _check_arguments(
+    train_steps: Any, seed: Any, pseudo_value: Any, pseudo_value_episodes: Any, journal_every: Any, log_interval: Any
+) -> None:
+    """Refuse a bad count, seed or ``pseudo_value`` of ``ActiveO2O(...)`` with one ``LineageError`` naming it."""
+    for label, value, low in (
+        ("train_steps", train_steps, 1),
+        ("seed", seed, 0),
+        ("pseudo_value_episodes", pseudo_value_episodes, 1),
+        ("journal_every", journal_every, 0),
+        ("log_interval", log_interval, 1),
+    ):
+        if not is_whole_number(value) or value < low:
+            raise LineageError(f"{label} must be an integer >= {low}, got {value!r}.")
+    if pseudo_value is not None and (
+        isinstance(pseudo_value, bool) or not isinstance(pseudo_value, Real) or not math.isfinite(pseudo_value)
+    ):
+        raise LineageError(
+            f"pseudo_value (v_R, the random policy's value) must be a finite number, or None to measure it; got "
+            f"{pseudo_value!r}."
+        )
 
 
 def _spec_json(env: Any) -> str | None:
@@ -190,8 +214,7 @@ class ActiveO2O:
         verbose: int = 0,
     ) -> None:
         names, items = lineage_names(models)
-        if isinstance(train_steps, bool) or int(train_steps) != train_steps or train_steps < 1:
-            raise LineageError(f"train_steps must be an integer >= 1, got {train_steps!r}.")
+        _check_arguments(train_steps, seed, pseudo_value, pseudo_value_episodes, journal_every, log_interval)
         train_steps = int(train_steps)
         selection_rule = _build_rule(rule, window, rule_kwargs)
         if evaluate_pretrained and not selection_rule.fine_tunes:

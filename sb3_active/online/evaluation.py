@@ -25,6 +25,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_active.errors import LineageError
 from sb3_active.online.rng import isolated_rng
+from sb3_active.selection.strategies import is_whole_number
 
 __all__ = [
     "Evaluation",
@@ -74,11 +75,9 @@ class EvaluationProtocol:
     deterministic: bool = True
 
     def __post_init__(self) -> None:
-        if self.eval_episodes is not None and (
-            int(self.eval_episodes) != self.eval_episodes or self.eval_episodes < 1
-        ):
+        if self.eval_episodes is not None and (not is_whole_number(self.eval_episodes) or self.eval_episodes < 1):
             raise LineageError(f"eval_episodes must be an integer >= 1 or None, got {self.eval_episodes!r}.")
-        if self.eval_episodes is None and (int(self.eval_steps) != self.eval_steps or self.eval_steps < 1):
+        if not is_whole_number(self.eval_steps) or (self.eval_episodes is None and self.eval_steps < 1):
             raise LineageError(f"eval_steps must be an integer >= 1, got {self.eval_steps!r}.")
 
     def cost_bound(self, env: gym.Env) -> int:

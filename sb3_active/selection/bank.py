@@ -28,7 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from sb3_active.errors import RunDirError
 from sb3_active.selection.strategies import SelectionRule, SelectionState, check_budget, make_rule
+from sb3_active.storage import read_json_file
 
 __all__ = ["CURVE_BANK_FORMAT", "CURVE_BANK_VERSION", "CurveBank", "Outcome", "replay"]
 
@@ -181,31 +183,42 @@ class CurveBank:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "curve bank") -> CurveBank:
-        """Inverse of :meth:`to_dict`."""
+        """Inverse of :meth:`to_dict`.
+
+        :raises RunDirError: (a ``ValueError``) ``data`` is not a curve bank, of another version, or its content is
+            missing or inconsistent; the message names ``source``
+        """
         if not isinstance(data, dict) or data.get("format") != CURVE_BANK_FORMAT:
-            raise ValueError(
-                f"{source} is not an sb3-active curve bank (no 'format': {CURVE_BANK_FORMAT!r})."
+            raise RunDirError(
+                f"{source} is not an sb3-active curve bank (no 'format': {CURVE_BANK_FORMAT!r}). "
+                "Fix: give a bank.json written by CurveBank.save / `sb3-active bank`."
             )
         if data.get("version") != CURVE_BANK_VERSION:
-            raise ValueError(
+            raise RunDirError(
                 f"{source} has curve-bank version {data.get('version')!r}; this sb3-active reads version "
                 f"{CURVE_BANK_VERSION}. Re-record the bank or use the matching sb3-active version."
             )
-        bank = cls(
-            values=data["values"],
-            true_values=data["true_values"],
-            names=data["names"],
-            configs=data["configs"],
-            train_steps=data["train_steps"],
-            eval_steps=data["eval_steps"],
-            pseudo_value=data["pseudo_value"],
-            env_id=data["env_id"],
-            dataset_id=data["dataset_id"],
-            seeds=data["seeds"],
-            metadata=data["metadata"],
-        )
-        if (bank.n_lineages, bank.n_iterations) != (data["n_lineages"], data["n_iterations"]):
-            raise ValueError(f"{source} is inconsistent: its header and its values disagree on K or N.")
+        try:
+            bank = cls(
+                values=data["values"],
+                true_values=data["true_values"],
+                names=data["names"],
+                configs=data["configs"],
+                train_steps=data["train_steps"],
+                eval_steps=data["eval_steps"],
+                pseudo_value=data["pseudo_value"],
+                env_id=data["env_id"],
+                dataset_id=data["dataset_id"],
+                seeds=data["seeds"],
+                metadata=data["metadata"],
+            )
+            consistent = (bank.n_lineages, bank.n_iterations) == (data["n_lineages"], data["n_iterations"])
+        except KeyError as exc:
+            raise RunDirError(f"{source} is a damaged curve bank: it has no {exc} entry. Fix: re-record it.") from None
+        except (TypeError, ValueError) as exc:
+            raise RunDirError(f"{source} is a damaged curve bank ({exc}). Fix: re-record it.") from None
+        if not consistent:
+            raise RunDirError(f"{source} is inconsistent: its header and its values disagree on K or N.")
         return bank
 
     def save(self, path: str | os.PathLike[str]) -> Path:
@@ -243,12 +256,7 @@ class CurveBank:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"no curve bank at {path}; record one with record_curve_bank() first.")
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise ValueError(
-                f"{path} is not valid JSON ({exc}); it is not a curve bank written by save()."
-            ) from exc
+        data = read_json_file(path, "a curve bank", "give a bank.json written by CurveBank.save / `sb3-active bank`.")
         return cls.from_dict(data, source=str(path))
 
     def __repr__(self) -> str:

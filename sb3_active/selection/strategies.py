@@ -289,8 +289,18 @@ class SelectionRule:
         return f"{type(self).__name__}({params})"
 
 
+def is_whole_number(x: Any) -> bool:
+    """``x`` is a whole number: an integer (not a ``bool``) or a finite float without fraction (not ``nan``,
+    ``inf``, ``None`` or a string), the one test every count and window of the selection core goes through."""
+    if isinstance(x, (bool, np.bool_)):
+        return False
+    if isinstance(x, (int, np.integer)):
+        return True
+    return isinstance(x, (float, np.floating)) and float(x).is_integer()
+
+
 def _check_window(window: int) -> int:
-    if isinstance(window, bool) or int(window) != window or window < 3:
+    if not is_whole_number(window) or window < 3:
         raise ValueError(
             f"window must be an integer >= 3 (a line plus one residual degree of freedom), got {window!r}."
         )
@@ -878,7 +888,7 @@ def check_budget(
         ("train_steps", train_steps, 1),
         ("eval_steps", eval_steps, 1),
     ):
-        if isinstance(x, bool) or int(x) != x or x < low:
+        if not is_whole_number(x) or x < low:
             raise BudgetError(f"{label} must be an integer >= {low}, got {x!r}.")
     if evaluate_pretrained:
         if not rule.fine_tunes:
@@ -895,6 +905,13 @@ def check_budget(
             )
         budget = int(budget) - upfront
     n_iterations = iterations_in_budget(budget, train_steps, eval_steps)
+    window = getattr(rule, "window", None)
+    if window is not None and window > max(3, n_iterations):
+        raise BudgetError(
+            f"rule {rule.name!r} has window={window:.6g}, more than the {n_iterations} iteration(s) the budget pays for: "
+            f"a lineage's curve never holds more than {n_iterations} values, so such a window is never filled. "
+            f"Fix: a window between 3 and {max(3, n_iterations)}, or a larger budget."
+        )
     needed = rule.min_transitions(n_lineages, int(train_steps), int(eval_steps))
     if needed > budget:
         if rule.fine_tunes:
