@@ -59,7 +59,7 @@ def test_on_policy_model_is_refused(tmp_path):
 
 def test_learning_starts_beyond_the_first_iteration_is_sb3s_warm_up_with_a_warning(tmp_path):
     """learning_starts counts the lineage's online transitions over its whole life, as in SB3 (issue 21)."""
-    with pytest.warns(UserWarning, match=r"first 1000 online transitions take .* 5 iteration\(s\) of train_steps=200"):
+    with pytest.warns(UserWarning, match=r"first 1000 online transitions take .* first 5 iteration\(s\) of train_steps=200"):
         selector = ActiveO2O([sac(learning_starts=1000)], env=pendulum, train_steps=200, run_dir=tmp_path)
     selector.close()
 

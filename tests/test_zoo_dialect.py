@@ -233,7 +233,7 @@ def test_learning_starts_and_episode_train_freq_entries_pass_the_online_checks(t
     env = gym.make("Pendulum-v1")
     for spec in config.candidates:
         model = build_model(spec, env, seed=0, device="cpu")
-        with pytest.warns(UserWarning, match=r"first 10000 online transitions take .* 34 iteration\(s\) of train_steps=300"):
+        with pytest.warns(UserWarning, match=r"first 10000 online transitions take .* first 33 iteration\(s\) of train_steps=300"):
             check_model(model, spec.name, config.train_steps, env)
     env.close()
 

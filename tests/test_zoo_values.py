@@ -55,6 +55,8 @@ YAML_CASES = [
     ("pseudo_value: -1200.0", "pseudo_value: .nan", "exp.pseudo_value"),
     ("pseudo_value: -1200.0", "pseudo_value: .inf", "exp.pseudo_value"),
     ("pseudo_value: -1200.0", "pseudo_value: -.inf", "exp.pseudo_value"),
+    ("pseudo_value: -1200.0", "pseudo_value: 1" + "0" * 400, "exp.pseudo_value"),  # an int beyond any float
+    ("learning_rate: !!float 3e-4", "learning_rate: 1" + "0" * 400, "candidates[0].hyperparams.learning_rate"),
     ("action_noise: 0.0", "action_noise: -1", "exp.dataset.collect.action_noise"),
     ("action_noise: 0.0", "action_noise: .nan", "exp.dataset.collect.action_noise"),
     ("budget: 600", "budget: .nan", "exp.budget"),
@@ -75,7 +77,7 @@ YAML_CASES = [
 ]
 
 
-@pytest.mark.parametrize(("old", "new", "key"), YAML_CASES, ids=[c[1] for c in YAML_CASES])
+@pytest.mark.parametrize(("old", "new", "key"), YAML_CASES, ids=[c[1][:40] for c in YAML_CASES])
 def test_bad_yaml_values_are_refused_at_load_time_and_nothing_is_trained(tmp_path, capsys, old, new, key):
     assert old in BASE
     path = tmp_path / "exp.yml"
@@ -179,6 +181,7 @@ CONSTRUCTOR_CASES = [
     ({"pseudo_value": math.nan}, LineageError, "pseudo_value"),
     ({"pseudo_value": math.inf}, LineageError, "pseudo_value"),
     ({"pseudo_value": "-100"}, LineageError, "pseudo_value"),
+    ({"pseudo_value": 10**400}, LineageError, "pseudo_value"),
     ({"train_steps": math.nan}, LineageError, "train_steps"),
     ({"train_steps": math.inf}, LineageError, "train_steps"),
     ({"eval_steps": math.nan}, LineageError, "eval_steps"),
@@ -191,7 +194,7 @@ CONSTRUCTOR_CASES = [
 ]
 
 
-@pytest.mark.parametrize(("kwargs", "error", "names"), CONSTRUCTOR_CASES, ids=[repr(c[0]) for c in CONSTRUCTOR_CASES])
+@pytest.mark.parametrize(("kwargs", "error", "names"), CONSTRUCTOR_CASES, ids=[repr(c[0])[:40] for c in CONSTRUCTOR_CASES])
 def test_bad_constructor_arguments_are_refused_naming_them(tmp_path, kwargs, error, names):
     existing = tmp_path / "a_file"
     existing.write_text("not a folder")

@@ -69,6 +69,8 @@ from sb3_active.selection.strategies import (
     RULES,
     SelectionRule,
     check_budget,
+    is_finite_number,
+    is_whole_number,
     iterations_in_budget,
     make_rule,
     rule_parameters,
@@ -528,15 +530,6 @@ _LINEAR = re.compile(r"^lin_([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)$")
 MAX_SEED = 2**32 - 1
 
 
-def _is_integral(value: Any) -> bool:
-    """``value`` is a whole number (an ``int``, or a finite ``float`` without fraction; not a ``bool``)."""
-    if isinstance(value, bool):
-        return False
-    if isinstance(value, int):
-        return True
-    return isinstance(value, float) and value.is_integer()
-
-
 def device_problem(device: str) -> str | None:
     """Why the torch ``device`` cannot be used on this machine, or ``None`` (``"auto"``: always usable).
 
@@ -581,7 +574,7 @@ class _Validator:
 
     def integer(self, key: str, value: Any, minimum: int = 0, maximum: int | None = None, why: str = "") -> int:
         """A whole number in ``[minimum, maximum]`` (``why``: the reason for the maximum, for the message)."""
-        if not _is_integral(value):
+        if not is_whole_number(value):
             finite = "a finite integer" if isinstance(value, float) and not math.isfinite(value) else "an integer"
             raise self.error(key, f"must be {finite} (write !!float 1e6 for 1e6), got {value!r}")
         value = int(value)
@@ -595,7 +588,7 @@ class _Validator:
         """A finite number (``.nan``, ``.inf`` and ``1e400`` refused), ``>= minimum`` if given."""
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(key, f"must be a number, got {value!r}")
-        if not math.isfinite(value):
+        if not is_finite_number(value):
             raise self.error(key, f"must be a finite number, got {value!r}")
         if minimum is not None and value < minimum:
             raise self.error(key, f"must be >= {minimum:g}, got {value!r}")
@@ -953,12 +946,12 @@ def _check_range(v: _Validator, key: str, name: str, value: Any) -> None:
     if value is None:
         return
     if kind == "integer":
-        if not _is_integral(value):
+        if not is_whole_number(value):
             raise v.error(key, f"{name} must be a finite integer, got {value!r}")
     elif isinstance(value, bool) or not isinstance(value, (int, float)):
         allowed = f" (or {', '.join(words)})" if words else ""
         raise v.error(key, f"{name} must be a number{allowed}, got {value!r}")
-    x = float(value)
+    x = float(value) if is_finite_number(value) else math.nan  # nan, inf, or an integer beyond a float
     below = low is not None and (x < low or (x == low and not low_in))
     above = high is not None and (x > high or (x == high and not high_in))
     if below or above or not math.isfinite(x):

@@ -20,13 +20,11 @@ training or evaluation, is charged to one budget; the loop, persistence and resu
 
 from __future__ import annotations
 
-import math
 import os
 import tempfile
 import warnings
 import weakref
 from collections.abc import Mapping, Sequence
-from numbers import Real
 from pathlib import Path
 from typing import Any
 
@@ -64,7 +62,7 @@ from sb3_active.online.manager import (
     run_progress,
 )
 from sb3_active.online.recording import record_curve_bank, record_lineage
-from sb3_active.selection.strategies import SelectionRule, is_whole_number, make_rule
+from sb3_active.selection.strategies import SelectionRule, is_finite_number, is_whole_number, make_rule
 from sb3_active.storage import atomic_write_bytes, atomic_write_json, read_json_file
 
 __all__ = ["ActiveO2O", "LineageError", "RunDirError", "record_curve_bank", "record_lineage"]
@@ -94,9 +92,7 @@ def _check_arguments(
     ):
         if not is_whole_number(value) or value < low:
             raise LineageError(f"{label} must be an integer >= {low}, got {value!r}.")
-    if pseudo_value is not None and (
-        isinstance(pseudo_value, bool) or not isinstance(pseudo_value, Real) or not math.isfinite(pseudo_value)
-    ):
+    if pseudo_value is not None and not is_finite_number(pseudo_value):
         raise LineageError(
             f"pseudo_value (v_R, the random policy's value) must be a finite number, or None to measure it; got "
             f"{pseudo_value!r}."

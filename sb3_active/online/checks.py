@@ -235,8 +235,8 @@ def check_model(model: Any, name: str, train_steps: int, env: gym.Env, warn: boo
         warnings.warn(
             f"lineage '{name}': learning_starts={model.learning_starts}, so its first {warm_up} online transitions "
             "take uniformly random actions and no gradient step (SB3's warm-up, counted over the lineage's whole "
-            f"online life: {-(-warm_up // train_steps)} iteration(s) of train_steps={train_steps} leave its policy "
-            "unchanged), all charged to the budget. For a pretrained model set learning_starts=0.",
+            f"online life: its first {warm_up // train_steps} iteration(s) of train_steps={train_steps} leave its "
+            "policy unchanged), all charged to the budget. For a pretrained model set learning_starts=0.",
             stacklevel=3,
         )
     if getattr(model, "_vec_normalize_env", None) is not None:

@@ -299,6 +299,17 @@ def is_whole_number(x: Any) -> bool:
     return isinstance(x, (float, np.floating)) and float(x).is_integer()
 
 
+def is_finite_number(x: Any) -> bool:
+    """``x`` is a real number (not a ``bool``) that is finite as a float (not ``nan``, ``±inf``, nor an integer too
+    large for a float)."""
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, float, np.integer, np.floating)):
+        return False
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
+
+
 def _check_window(window: int) -> int:
     if not is_whole_number(window) or window < 3:
         raise ValueError(
@@ -881,7 +892,8 @@ def check_budget(
         budget pays for
     :raises BudgetError: (a ``ValueError``) the budget cannot pay for what the rule needs at least
         (``rule.min_transitions``: one iteration per candidate for ``active``/``ucb``/``fta``/...,
-        one iteration for ``fts``, K evaluations for ``best``), or a count is not an integer
+        one iteration for ``fts``, K evaluations for ``best``), a count is not an integer (``None``, ``nan`` and
+        ``inf`` included), or the rule's ``window`` is longer than ``max(3, N)`` (never filled)
     """
     for label, x, low in (
         ("budget", budget, 0),
@@ -905,13 +917,6 @@ def check_budget(
             )
         budget = int(budget) - upfront
     n_iterations = iterations_in_budget(budget, train_steps, eval_steps)
-    window = getattr(rule, "window", None)
-    if window is not None and window > max(3, n_iterations):
-        raise BudgetError(
-            f"rule {rule.name!r} has window={window:.6g}, more than the {n_iterations} iteration(s) the budget pays for: "
-            f"a lineage's curve never holds more than {n_iterations} values, so such a window is never filled. "
-            f"Fix: a window between 3 and {max(3, n_iterations)}, or a larger budget."
-        )
     needed = rule.min_transitions(n_lineages, int(train_steps), int(eval_steps))
     if needed > budget:
         if rule.fine_tunes:
@@ -924,6 +929,13 @@ def check_budget(
         raise BudgetError(
             f"a budget of {budget} transitions{after} is too small for rule {rule.name!r} with {n_lineages} "
             f"candidates: it needs at least {needed} ({why}); raise the budget or use fewer candidates."
+        )
+    window = getattr(rule, "window", None)
+    if window is not None and window > max(3, n_iterations):
+        raise BudgetError(
+            f"rule {rule.name!r} has window={window:.6g}, more than the {n_iterations} iteration(s) the budget pays "
+            f"for: a lineage's curve never holds more than {n_iterations} values, so such a window is never filled. "
+            f"Fix: a window between 3 and {max(3, n_iterations)}, or a larger budget."
         )
     return n_iterations
 
