@@ -513,7 +513,7 @@ _TOP_KEYS = {
     "seeds": "list of experiment seeds (independent repetitions)",
     "fixed_reset_seed": "reset seed of the downstream task (null = stochastic starts)",
     "pseudo_value": "v_R, the random-policy value (null = measured)",
-    "device": "torch device for every model",
+    "device": "torch device for every model (auto, cpu, or a cuda:<n> / mps device this machine has)",
     "env_wrapper": "rl-zoo env_wrapper: wrappers of the env and of the offline data, for every candidate",
     "frame_stack": "rl-zoo frame_stack: stack this many observations (env and offline data)",
     "evaluate_pretrained": "evaluate every pretrained policy first, charged to the budget (default false)",
