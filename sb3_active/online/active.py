@@ -36,6 +36,7 @@ from sb3_active.callbacks.selection import SelectionCallback
 from sb3_active.callbacks.tensorboard import LineageTensorBoardCallback
 from sb3_active.errors import LineageError, RunDirError
 from sb3_active.locking import lock_run_dir
+from sb3_active.numbers import is_finite_number, is_whole_number
 from sb3_active.online.checks import (
     EnvFactory,
     check_model,
@@ -97,6 +98,26 @@ def _resolved_path(stored: str | None, run_dir: Path) -> str | None:
     if stored is None:
         return None
     return stored if os.path.isabs(stored) else os.path.normpath(os.path.join(run_dir, stored))
+
+
+def _check_arguments(
+    train_steps: Any, seed: Any, pseudo_value: Any, pseudo_value_episodes: Any, journal_every: Any, log_interval: Any
+) -> None:
+    """Refuse a bad count, seed or ``pseudo_value`` of ``ActiveO2O(...)`` with one ``LineageError`` naming it."""
+    for label, value, low in (
+        ("train_steps", train_steps, 1),
+        ("seed", seed, 0),
+        ("pseudo_value_episodes", pseudo_value_episodes, 1),
+        ("journal_every", journal_every, 0),
+        ("log_interval", log_interval, 1),
+    ):
+        if not is_whole_number(value) or value < low:
+            raise LineageError(f"{label} must be an integer >= {low}, got {value!r}.")
+    if pseudo_value is not None and not is_finite_number(pseudo_value):
+        raise LineageError(
+            f"pseudo_value (v_R, the random policy's value) must be a finite number, or None to measure it; got "
+            f"{pseudo_value!r}."
+        )
 
 
 def _spec_json(env: Any) -> str | None:
@@ -211,8 +232,7 @@ class ActiveO2O:
         verbose: int = 0,
     ) -> None:
         names, items = lineage_names(models)
-        if isinstance(train_steps, bool) or int(train_steps) != train_steps or train_steps < 1:
-            raise LineageError(f"train_steps must be an integer >= 1, got {train_steps!r}.")
+        _check_arguments(train_steps, seed, pseudo_value, pseudo_value_episodes, journal_every, log_interval)
         train_steps = int(train_steps)
         selection_rule = _build_rule(rule, window, rule_kwargs)
         if evaluate_pretrained and not selection_rule.fine_tunes:
@@ -314,7 +334,7 @@ class ActiveO2O:
         try:
             for name, model in zip(names, items):
                 check_model(model, name, train_steps, probe)
-                check_model(model, name, train_steps, eval_probe)
+                check_model(model, name, train_steps, eval_probe, warn=False)
             protocol.cost_bound(eval_probe)
             limit = max_episode_steps(eval_probe)
             if protocol.eval_episodes is None and limit is not None and protocol.eval_steps < limit:

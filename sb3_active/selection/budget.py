@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from sb3_active.errors import BudgetError
+from sb3_active.numbers import is_whole_number
 from sb3_active.selection.rules.base import SelectionRule
 
 __all__ = ["check_budget", "iterations_in_budget"]
@@ -38,14 +39,15 @@ def check_budget(
         budget pays for
     :raises BudgetError: (a ``ValueError``) the budget cannot pay for what the rule needs at least
         (``rule.min_transitions``: one iteration per candidate for ``active``/``ucb``/``fta``/...,
-        one iteration for ``fts``, K evaluations for ``best``), or a count is not an integer
+        one iteration for ``fts``, K evaluations for ``best``), a count is not an integer (``None``, ``nan`` and
+        ``inf`` included), or the rule's ``window`` is longer than a lineage's forecast list can ever be (N + 2)
     """
     for label, x, low in (
         ("budget", budget, 0),
         ("train_steps", train_steps, 1),
         ("eval_steps", eval_steps, 1),
     ):
-        if isinstance(x, bool) or int(x) != x or x < low:
+        if not is_whole_number(x) or x < low:
             raise BudgetError(f"{label} must be an integer >= {low}, got {x!r}.")
     if evaluate_pretrained:
         if not rule.fine_tunes:
@@ -74,5 +76,13 @@ def check_budget(
         raise BudgetError(
             f"a budget of {budget} transitions{after} is too small for rule {rule.name!r} with {n_lineages} "
             f"candidates: it needs at least {needed} ({why}); raise the budget or use fewer candidates."
+        )
+    window = getattr(rule, "window", None)
+    longest = n_iterations + 2  # the two pseudo-estimates v_R, then one estimate per iteration
+    if window is not None and window > longest:
+        raise BudgetError(
+            f"rule {rule.name!r} has window={window:.6g}, more than the {longest} values a lineage's forecast list "
+            f"can ever hold (2 pseudo-estimates + the {n_iterations} iteration(s) the budget pays for), so such a "
+            f"window is never filled. Fix: a window between 3 and {longest}, or a larger budget."
         )
     return n_iterations

@@ -6,6 +6,7 @@ import inspect
 import math
 from typing import Any, ClassVar
 
+from sb3_active.numbers import is_whole_number
 from sb3_active.selection.state import SelectionState
 
 __all__ = ["TIE_RTOL", "SelectionRule"]
@@ -105,7 +106,7 @@ class SelectionRule:
 
 
 def _check_window(window: int) -> int:
-    if isinstance(window, bool) or int(window) != window or window < 3:
+    if not is_whole_number(window) or window < 3:
         raise ValueError(
             f"window must be an integer >= 3 (a line plus one residual degree of freedom), got {window!r}."
         )
