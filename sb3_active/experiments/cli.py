@@ -279,10 +279,12 @@ def _report(args: argparse.Namespace) -> int:
                 f"{root} is not an sb3-active run directory (no experiment.json, no seed_* folders). "
                 "Fix: pass RUN_DIR/NAME/seed_s as written by `sb3-active run`."
             )
+    from sb3_active.experiments.layout import UNSMOOTHED_URL
+
     for d in dirs:
         path = write_report(d)
         print(f"Report:       {path}")
-        print(f"TensorBoard:  tensorboard --logdir {d / 'tb'}")
+        print(f"TensorBoard:  tensorboard --logdir {d / 'tb'}, then open {UNSMOOTHED_URL}")
     if len(dirs) > 1:
         from sb3_active.experiments.report import write_experiment_summary
 

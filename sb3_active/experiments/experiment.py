@@ -22,6 +22,7 @@ from typing import Any
 
 from sb3_active.errors import ConfigError, ExperimentError
 from sb3_active.experiments.layout import (
+    UNSMOOTHED_URL,
     RunPaths,
     read_candidate,
     read_experiment,
@@ -1052,7 +1053,7 @@ def _run_seed_stages(
         report = write_report(paths.root)
         tb = paths.tensorboard
         print(f"Report:       {report}")
-        print(f"TensorBoard:  tensorboard --logdir {tb}")
+        print(f"TensorBoard:  tensorboard --logdir {tb}, then open {UNSMOOTHED_URL}")
         best_path = _best_policy_path(paths)
         if best_path is not None:
             print(f"Chosen policy: {best_path}")

@@ -30,6 +30,7 @@ if TYPE_CHECKING:
     from sb3_active.experiments.zoo import ExperimentConfig
 
 __all__ = [
+    "UNSMOOTHED_URL",
     "RunPaths",
     "read_candidate",
     "read_experiment",
@@ -39,6 +40,10 @@ __all__ = [
     "run_paths",
     "write_json",
 ]
+
+#: the TensorBoard address that opens the custom-scalars tab without smoothing, so a late jump of a lineage's
+#: value stays on the chart (TensorBoard scales charts to the smoothed points; ``callbacks/tensorboard.py``)
+UNSMOOTHED_URL = "http://localhost:6006/#custom_scalars&_smoothingWeight=0"
 
 
 @dataclass(frozen=True)

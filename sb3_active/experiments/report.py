@@ -27,7 +27,13 @@ from typing import Any
 import numpy as np
 
 from sb3_active.errors import ExperimentError
-from sb3_active.experiments.layout import RunPaths, read_candidate, read_experiment, read_online_state
+from sb3_active.experiments.layout import (
+    UNSMOOTHED_URL,
+    RunPaths,
+    read_candidate,
+    read_experiment,
+    read_online_state,
+)
 from sb3_active.storage import json_schema_problem
 
 __all__ = [
@@ -346,7 +352,7 @@ def write_report(run_dir: str | os.PathLike[str], print_table: bool = True) -> P
         f"- {len(run.names)} candidates; rule `{cfg['rule']}` {cfg['rule_kwargs'] or ''}",
         (f"- budget {cfg['budget']} transitions = {n_iter} iterations of {cfg['train_steps']} train + "
         f"{cfg['eval_steps']} eval; spent {spent} in {first}{len(tuned)} iterations, {switches} switches"),
-        f"- TensorBoard: `tensorboard --logdir {root / 'tb'}`",
+        f"- TensorBoard: `tensorboard --logdir {root / 'tb'}`, then open {UNSMOOTHED_URL} (no smoothing)",
         "",
         _best_line(run),
         "",
