@@ -11,7 +11,7 @@ Two splits, both fixed in ``sb3_active.selection.synthetic`` before any rule was
 
 Problems cycle over every (mix, K, N) combination, each with its own seed. Every rule is
 replayed on every problem with ``sb3_active.selection.bank.replay`` (the random baselines with
-the problem's seed). Reported per split: the mean normalized score (SPEC §6) with a 95 % BCa
+the problem's seed). Reported per split: the mean normalized score (docs/selection.md, "Scores") with a 95 % BCa
 bootstrap CI over problems (``scipy.stats.bootstrap``, 2,000 resamples), per mix and overall,
 and the paired per-problem difference of every rule against each reference rule (``active``,
 ``ucb``, ``halving``) with its bootstrap CI. The recommendation test of issue 10 is applied to

@@ -13,8 +13,8 @@
   job (pretraining, curve banks; local processes or Ray) runs with 1.
 * Recommended for the library too: ``sb3_active.set_torch_threads(1)``. The networks of off-policy RL
   (two or three layers of 256) are too small for intra-op threads to pay for their synchronisation,
-  and when several processes share a few cores each extra thread only competes for them (the README's
-  first ``ActiveO2O`` example ran about 20x slower on a 2-core machine with torch's default).
+  and when several processes share a few cores each extra thread only competes for them (the
+  ``ActiveO2O`` example of docs/online.md ran about 20x slower on a 2-core machine with torch's default).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The local-linear forecast of SPEC §2 against statsmodels, and its degenerate cases."""
+"""The local-linear forecast of docs/selection.md against statsmodels, and its degenerate cases."""
 
 from __future__ import annotations
 

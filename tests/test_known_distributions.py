@@ -1,4 +1,4 @@
-"""The exact DP solver reproduces the paper's illustrative example (SPEC §3)."""
+"""The exact DP solver reproduces the paper's illustrative example (docs/selection.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Selection rules and their state (SPEC §3)."""
+"""Selection rules and their state (docs/selection.md)."""
 
 from __future__ import annotations
 

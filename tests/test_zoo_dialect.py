@@ -219,7 +219,7 @@ def test_allowed_keys_are_real_hyperparameters(tmp_path: Path):
 
 # ------------------------------------------------------------------ learning_starts and train_freq in episodes (issue 21)
 def test_learning_starts_and_episode_train_freq_entries_pass_the_online_checks(tmp_path: Path):
-    """td3.yml's HalfCheetah-v4 (learning_starts 10000: the README's example) and ddpg.yml's HumanoidBulletEnv-v0
+    """td3.yml's HalfCheetah-v4 (learning_starts 10000: the example of docs/configs.md) and ddpg.yml's HumanoidBulletEnv-v0
     (train_freq [1, "episode"], gradient_steps -1) with train_steps 300: accepted by the online stage's checks,
     learning_starts with a warning that it is SB3's warm-up over the lineage's online life."""
     from sb3_active.online.checks import check_model

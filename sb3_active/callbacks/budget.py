@@ -1,6 +1,6 @@
 """The budget ledger and the SB3 callback that charges every environment transition to it.
 
-The online stage of SPEC §1 has one budget ``M`` of real environment transitions.
+The online stage (docs/selection.md, "The algorithm") has one budget ``M`` of real environment transitions.
 :class:`BudgetLedger` is the single account every transition is charged to, once,
 as it happens: training transitions (taken inside ``model.learn``, charged by
 :class:`BudgetCallback`), evaluation transitions (charged by the evaluation loop)

@@ -12,7 +12,7 @@ Layout under ``log_dir`` (x-axis of the ``selection``/``budget`` tags: transitio
                                                       measured value (at the transitions spent once it is
                                                       known); else at x = 0 the value the rule holds for π⁰:
                                                       v_R, the pseudo-estimate every forecast starts from
-                                                      (the active rule never evaluates π⁰, SPEC §3); then
+                                                      (the active rule never evaluates π⁰); then
                                                       the estimate after each of its iterations
                             selection/pretrained_value  π⁰'s measured value, once, where it was evaluated
                                                       (``evaluate_pretrained=True``, the ``best`` rule): a

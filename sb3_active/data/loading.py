@@ -1,7 +1,7 @@
 """Loading Minari datasets into ``OfflineData``.
 
 ``load_dataset`` turns a Minari dataset (by id, or by path) into flat float32
-transition arrays with the traps of SPEC §4 handled once, here:
+transition arrays with the known traps (docs/data.md) handled once, here:
 
 * Minari stores ``T + 1`` observations per episode of ``T`` steps: transition ``k``
   is ``obs[k] -> obs[k + 1]``;

@@ -1,4 +1,4 @@
-"""The random-policy value v_R (SPEC §2, §6), measured with fixed seeds and cached on disk.
+"""The random-policy value v_R (docs/selection.md), measured with fixed seeds and cached on disk.
 
 v_R is both the pseudo-estimate that starts every lineage's forecast and the
 zero of the normalized score. It is the mean undiscounted episode return of a

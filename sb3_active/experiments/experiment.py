@@ -835,7 +835,7 @@ def record_bank(
     """Record a curve bank: every candidate fine-tuned alone for N iterations (resumable, parallel).
 
     :param true_eval_episodes: also record, for every policy, a more accurate value over this many
-        episodes (the bank's ``true_values``, used for scoring; SPEC §6 stochastic mode). These
+        episodes (the bank's ``true_values``, used for scoring; the stochastic-start evaluation mode). These
         evaluations are not charged to any budget.
 
     :return: path of ``bank.json``

@@ -399,7 +399,7 @@ class CandidateSpec:
 class ExperimentConfig:
     """A validated experiment (one top-level key of a zoo YAML file).
 
-    Budget accounting follows SPEC §1 and is the selection core's
+    Budget accounting follows docs/selection.md ("The algorithm") and is the selection core's
     (``sb3_active.selection.budget.iterations_in_budget``): ``n_iterations = budget // (train_steps
     + eval_cost)``, where an evaluation costs ``eval_steps``, or ``eval_episodes × eval_time_limit``
     when evaluating by episodes (what the live run charges at most).

@@ -1,4 +1,4 @@
-"""``ActiveO2O``: budget-aware online selection and fine-tuning of SB3 models (SPEC §1, online stage).
+"""``ActiveO2O``: budget-aware online selection and fine-tuning of SB3 models (the paper's online stage; docs/online.md).
 
 ::
 
@@ -183,14 +183,14 @@ class ActiveO2O:
     :param tensorboard_log: TensorBoard root for per-lineage scalars and each model's SB3 logs (``config.json``
         keeps it relative to ``run_dir`` when it lies inside or beside it: a moved run dir logs in its new place)
     :param seed: seed of everything the run draws (lineage streams, the rule's RNG, v_R)
-    :param pseudo_value: ``v_R`` (SPEC §2); ``None``: measured on the eval env with a uniformly random policy
+    :param pseudo_value: ``v_R`` (the random policy's value, docs/selection.md); ``None``: measured on the eval env with a uniformly random policy
     :param pseudo_value_episodes: episodes of that measurement
     :param keep_policies: keep every policy of every lineage on disk (``run_dir/policies``)
     :param evaluate_pretrained: evaluate every pretrained policy π⁰ first (in index order, ``K`` evaluations
         charged to the budget, so ``N = (budget − K · eval cost) // (train_steps + eval cost)``): their values
         are logged (TensorBoard ``selection/value`` at iteration 0, ``history``), count for the best value
         ``v*`` and a π⁰ may be returned by the rules that return the best estimate; the forecasts still
-        start from ``v_R`` (SPEC §2). Off by default: the paper's ``active`` never evaluates π⁰. Not for
+        start from ``v_R`` (the random policy's value, docs/selection.md). Off by default: the paper's ``active`` never evaluates π⁰. Not for
         ``best``/``random``, which do not fine-tune.
         Replay a curve bank the same way with ``replay(..., evaluate_pretrained=True)``
     :param journal_every: the in-flight journal is rewritten every this many transitions (resume
@@ -462,7 +462,7 @@ class ActiveO2O:
         the run dir, unless the run's env factories were custom code that only a pickle could hold
         (``env_factories.pkl``): then pass ``env=``/``eval_env=``, or ``trust_pickles=True`` to unpickle
         them. The lineages' SB3 model zips are loaded as SB3 loads them, which unpickles some of their
-        entries (``cloudpickle``): open only run directories you trust (see README, "Safety").
+        entries (``cloudpickle``): open only run directories you trust (see docs/online.md, "Safety: what is trusted").
 
         :param env: / ``eval_env``: the training / evaluation env (id, ``EnvSpec`` or factory); default: as declared
         :param trust_pickles: unpickle ``env_factories.pkl`` (it runs whatever code the file names)

@@ -3,10 +3,10 @@
 A policy is evaluated by ``eval_steps`` transitions (its value: the mean return of the episodes
 completed within them) or by ``eval_episodes`` whole episodes; every transition is charged to the
 budget, and :meth:`EvaluationProtocol.cost_bound` is what the budget plans per evaluation.
-:func:`measure_pseudo_value` measures ``v_R``, the uniformly random policy's value (SPEC §2).
+:func:`measure_pseudo_value` measures ``v_R``, the uniformly random policy's value (docs/selection.md, "The algorithm").
 
 Where "every transition goes to one budget" stops: ``v_R`` is a property of the environment, not
-of any candidate (SPEC §2: "known a priori, measured once per environment"), so its measurement
+of any candidate (the paper: "known a priori"; measured once per environment), so its measurement
 is *not* charged to the budget: charging it would make N depend on whether ``v_R`` was given or
 measured, and a curve bank would no longer replay the live run's budget. Its transitions are
 counted instead (:func:`pseudo_value_record`), persisted once in the run dir

@@ -1,7 +1,7 @@
 """One lineage of the online stage: a model, its own envs, replay buffer and RNG streams.
 
 A *lineage* i is the sequence π⁰ⁱ (pretrained), π¹ⁱ, π²ⁱ, … where π^{t+1} is π^t
-after one fine-tuning iteration (SPEC §1). Lineages never share data or weights,
+after one fine-tuning iteration (docs/selection.md, "The algorithm"). Lineages never share data or weights,
 and — what makes a live run replay exactly on a curve bank — a lineage's
 trajectory does not depend on when, or between which other lineages, its
 iterations run:

@@ -1,4 +1,4 @@
-"""Curve banks and exact replay (SPEC §6).
+"""Curve banks and exact replay (docs/selection.md, "Scores").
 
 A *curve bank* holds, for K candidate lineages, the value estimates of their
 policies after ``j = 0 .. N`` fine-tuning iterations (``j = 0``: the pretrained
@@ -9,7 +9,7 @@ exactly and for free: :func:`replay` runs the same loop as the live run
 (``sb3_active.selection.rules``), reading each new estimate from the bank instead of
 fine-tuning a model.
 
-Scoring (SPEC §1, §6): the oracle is the highest *true* value over every lineage
+Scoring (docs/selection.md, "Scores"): the oracle is the highest *true* value over every lineage
 and every iteration the budget reaches, ``v_oracle = max_{i, j ≤ N} v(π_jⁱ)``
 (the estimates stand in for the true values when the bank has none, e.g. with a
 fixed reset seed where a deterministic policy has one exact return). A procedure

@@ -34,7 +34,7 @@ def check_budget(
     :param eval_steps: evaluation transitions per iteration (and per pretrained evaluation of ``best``)
     :param evaluate_pretrained: every pretrained policy π⁰ⁱ is evaluated first, charged (``K · eval_steps``
         off the top; their estimates count for ``v*`` and may be returned, the forecasts still start from
-        ``v_R``, SPEC §2); only for rules that fine-tune (``best``/``random`` do not)
+        ``v_R``, docs/selection.md); only for rules that fine-tune (``best``/``random`` do not)
     :return: ``N = (budget − [K · eval_steps]) // (train_steps + eval_steps)``, the fine-tuning iterations the
         budget pays for
     :raises BudgetError: (a ``ValueError``) the budget cannot pay for what the rule needs at least

@@ -1,4 +1,4 @@
-"""Local-linear value forecast of a lineage (SPEC §2, the paper's Alg. 3 corrected).
+"""Local-linear value forecast of a lineage (the paper's Alg. 3, corrected; docs/selection.md).
 
 A lineage's value list ``V`` holds, oldest first, the pseudo-estimates (two copies
 of ``v_R``, the value of a uniformly random policy, at times ``t = -1, 0``) and then
@@ -72,7 +72,7 @@ class Forecast:
 
 
 def forecast_horizon(window: int, n_iterations: int, iterations_spent: int) -> int:
-    """Horizon ``δ = min(w, N − j)`` of SPEC §2, recomputed at every choice.
+    """Horizon ``δ = min(w, N − j)`` (docs/selection.md), recomputed at every choice.
 
     :param window: window ``w``
     :param n_iterations: total number ``N`` of fine-tuning iterations of the budget
@@ -87,7 +87,7 @@ def _clip(x: float) -> float:
 
 
 def forecast(values: Sequence[float] | np.ndarray, window: int, horizon: int) -> Forecast:
-    """Local-linear forecast of SPEC §2.
+    """Local-linear forecast of docs/selection.md, "The algorithm".
 
     :param values: the full value list ``V`` of one lineage, oldest first, *including*
         the pseudo-estimates (a fresh lineage has ``V = [v_R, v_R]``); at least one value,

@@ -1,4 +1,4 @@
-"""Exact dynamic programming for known-distribution selection problems (SPEC §3, "Illustrative example").
+"""Exact dynamic programming for known-distribution selection problems (the paper's "Illustrative example").
 
 The paper's illustrative example: K configurations, each fine-tuning iteration of
 configuration ``i`` yields a policy whose value is drawn, independently of

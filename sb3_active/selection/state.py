@@ -30,7 +30,7 @@ class SelectionState:
     * ``values[i]``: estimates of π¹ⁱ, π²ⁱ, … from lineage ``i``'s fine-tuning
       iterations, oldest first (no pseudo-estimates)
     * ``pretrained_values[i]``: estimate of π⁰ⁱ if it was evaluated, else ``None``
-    * ``iterations_spent``: fine-tuning iterations so far (``j`` of SPEC §2)
+    * ``iterations_spent``: fine-tuning iterations so far (``j`` of the forecast horizon)
     * ``history``: every record in order, as ``[lineage, iteration, value]``
     * ``rng``: ``np.random.Generator`` (its state is serialised)
     * ``memo``: JSON-able memory a rule needs between calls (e.g. fts's lineage)
@@ -73,7 +73,7 @@ class SelectionState:
         return self.n_iterations - self.iterations_spent
 
     def forecast_values(self, lineage: int) -> list[float]:
-        """The list ``V`` of SPEC §2 for ``lineage``: ``[v_R, v_R]`` then its fine-tuned estimates."""
+        """The forecast list ``V`` (docs/selection.md) for ``lineage``: ``[v_R, v_R]`` then its fine-tuned estimates."""
         return [self.pseudo_value, self.pseudo_value, *self.values[lineage]]
 
     def record(self, lineage: int, value: float, fine_tuned: bool = True) -> None:

@@ -53,7 +53,7 @@ def improvement_evidence(values: list[float], noise: float) -> float:
 class ActiveCommitRule(ActiveRule):
     """active_commit: ``active``, except that it stops touring while no lineage shows any improvement.
 
-    The paper's admitted weakness (SPEC §3): when every lineage is still in a long warm-up,
+    The paper's admitted weakness (its "Main results"): when every lineage is still in a long warm-up,
     ``active``'s criterion ``(v* − ṽ)/s̃`` prefers whichever lineages are noisiest or creep up
     by tiny amounts, so it spreads the budget over many candidates and none of them gets deep
     enough to leave its warm-up. On curves, the warm-up regime is visible as *no lineage being
@@ -199,7 +199,7 @@ class ActiveAutoRule(ActiveCommitRule):
 class ActiveHalvingRule(ActiveRule):
     """active_halving: ``active``'s choice, among the survivors of a successive-halving schedule.
 
-    The paper's admitted weakness (SPEC §3) is that ``active`` tours every candidate while none
+    The paper's admitted weakness (its "Main results") is that ``active`` tours every candidate while none
     improves, so none gets deep enough to leave a long warm-up. Successive halving guarantees
     depth but ranks on single noisy estimates and ignores the forecasts. This rule keeps
     ``active``'s criterion ``argmin_i (v* − ṽⁱ)/s̃ⁱ`` and its initialisation (one iteration per

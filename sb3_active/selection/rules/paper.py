@@ -61,7 +61,7 @@ def required_scale(v_star: float, fc: Forecast) -> float:
 
 
 class ActiveRule(_ForecastRule):
-    """The paper's method, "auto-calibrated UCB" (SPEC §3).
+    """The paper's method, "auto-calibrated UCB" (docs/selection.md).
 
     One initialisation iteration per lineage in index order (the pretrained policies are
     never evaluated on their own), then fine-tune ``argmin_i (v* − ṽⁱ) / s̃ⁱ``: the lineage

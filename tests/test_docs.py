@@ -1,0 +1,91 @@
+"""The README's and docs/'s Python examples run, in a tiny setting, so the documentation cannot rot.
+
+Every ```` ```python ```` block of ``README.md`` and ``docs/*.md`` is executed; the blocks of one file run in
+order in one fresh Python process (later blocks may use earlier names), in a temporary folder, with this
+session's Minari root. An HTML comment on the line before a block steers it:
+
+* ``<!-- docs-test: set k=v k=v -->``: every ``k=<number>`` in the block becomes ``k=v`` (the tiny setting:
+  fewer gradient steps, a smaller budget), the code otherwise as printed;
+* ``<!-- docs-test: ...; setup: <python> -->``: run ``<python>`` first (e.g. make the local dataset the example
+  loads); ``setup:`` comes last;
+* ``<!-- docs-test: skip: <reason> -->``: not run (a reason is required: e.g. it downloads from the internet).
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+_FENCE = re.compile(r"^```python\n(.*?)^```$", re.M | re.S)
+_DIRECTIVE = re.compile(r"<!--\s*docs-test:(.*?)-->\s*$")
+
+
+@dataclass
+class Block:
+    page: Path
+    line: int
+    code: str
+    settings: dict[str, str]
+    setup: str
+    skip: str | None
+
+
+def blocks(page: Path) -> list[Block]:
+    text = page.read_text(encoding="utf-8")
+    out = []
+    for m in _FENCE.finditer(text):
+        line = text.count("\n", 0, m.start()) + 1
+        before = text[: m.start()].rstrip("\n").rsplit("\n", 1)[-1]
+        settings, setup, skip = {}, "", None
+        d = _DIRECTIVE.search(before)
+        if d is not None:
+            head, _, setup = d.group(1).partition("setup:")  # the setup code (last) may hold semicolons
+            setup = setup.strip()
+            for part in (p.strip() for p in head.split(";")):
+                if part.startswith("skip"):
+                    skip = part.partition(":")[2].strip()
+                    assert skip, f"{page.name}:{line}: a skipped block must say why (skip: <reason>)"
+                elif part.startswith("set "):
+                    settings.update(kv.split("=", 1) for kv in part[4:].split())
+                elif part:
+                    raise AssertionError(f"{page.name}:{line}: unknown docs-test directive {part!r}")
+        out.append(Block(page, line, m.group(1), settings, setup, skip))
+    return out
+
+
+def tiny(block: Block) -> str:
+    code = block.code
+    for key, value in block.settings.items():
+        code, n = re.subn(rf"\b{re.escape(key)}\s*=\s*[0-9][0-9_.eE+]*", f"{key}={value}", code)
+        assert n, f"{block.page.name}:{block.line}: 'set {key}=' matches nothing in the block"
+    return code
+
+
+def test_every_page_with_code_is_collected_and_skips_say_why():
+    found = {p.name: blocks(p) for p in PAGES}
+    assert sum(len(b) for b in found.values()) >= 6
+    assert found["README.md"] and not any(b.skip for b in found["README.md"])
+    assert {"online.md", "offline.md", "selection.md", "data.md"} <= {n for n, b in found.items() if b}
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("page", [p for p in PAGES if any(not b.skip for b in blocks(p))], ids=lambda p: p.name)
+def test_the_examples_of_a_page_run(page: Path, tmp_path: Path):
+    parts = []
+    for block in blocks(page):
+        if block.skip:
+            continue
+        if block.setup:
+            parts.append(block.setup)
+        parts.append(f"# --- {page.name}, line {block.line}\n" + tiny(block))
+    script = tmp_path / f"{page.stem}_examples.py"
+    script.write_text("\n\n".join(parts) + "\n", encoding="utf-8")
+    proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=590)
+    assert proc.returncode == 0, f"{page.name}'s examples failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
