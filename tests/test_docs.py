@@ -23,7 +23,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-_FENCE = re.compile(r"^```python\n(.*?)^```$", re.M | re.S)
+_FENCE = re.compile(r"^```python\n(.*?)^```$", re.MULTILINE | re.DOTALL)
 _DIRECTIVE = re.compile(r"<!--\s*docs-test:(.*?)-->\s*$")
 
 
@@ -87,5 +87,5 @@ def test_the_examples_of_a_page_run(page: Path, tmp_path: Path):
         parts.append(f"# --- {page.name}, line {block.line}\n" + tiny(block))
     script = tmp_path / f"{page.stem}_examples.py"
     script.write_text("\n\n".join(parts) + "\n", encoding="utf-8")
-    proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=590)
+    proc = subprocess.run([sys.executable, str(script)], check=False, cwd=tmp_path, capture_output=True, text=True, timeout=590)
     assert proc.returncode == 0, f"{page.name}'s examples failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
