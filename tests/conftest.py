@@ -9,6 +9,7 @@ import os
 import tempfile
 
 import pytest
+from helpers import TINY_EXPERIMENT
 
 _ROOT = tempfile.mkdtemp(prefix="sb3-active-tests-")
 
@@ -35,28 +36,6 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
-
-
-TINY_EXPERIMENT = """
-tiny:
-  env_id: Pendulum-v1
-  dataset:
-    id: test/pendulum/tiny-experiment-v0
-    collect: {policy: random, n_steps: 400, seed: 0}
-  candidates:
-    - algo: [td3bc, iql]
-      hyperparams:
-        batch_size: 32
-        learning_starts: 0
-        policy_kwargs: "dict(net_arch=[16, 16])"
-  pretrain_steps: 30
-  budget: 1500                  # 5 iterations of 100 train + 200 eval transitions
-  train_steps: 100
-  eval_steps: 200
-  rule: active
-  seeds: [0, 1]
-  pseudo_value: -1200.0         # v_R given: no time spent measuring it
-"""
 
 
 @pytest.fixture(scope="session")

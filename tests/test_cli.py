@@ -10,29 +10,11 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from helpers import tiny_experiment_yaml
 
 from sb3_active.experiments.cli import build_parser, main
 
-TINY = """
-tiny:
-  env_id: Pendulum-v1
-  dataset:
-    id: test/pendulum/tiny-cli-v0
-    collect: {policy: random, n_steps: 400, seed: 0}
-  candidates:
-    - algo: [td3bc, iql]
-      hyperparams:
-        batch_size: 32
-        learning_starts: 0
-        policy_kwargs: "dict(net_arch=[16, 16])"
-  pretrain_steps: 50
-  budget: 1200                  # 4 iterations of 100 train + 200 eval transitions
-  train_steps: 100
-  eval_steps: 200
-  rule: active
-  seeds: [0]
-  pseudo_value: -1200.0         # v_R given: the test does not spend time measuring it
-"""
+TINY = tiny_experiment_yaml("test/pendulum/tiny-cli-v0", pretrain_steps=50, budget=1200, seeds="[0]")
 
 
 def sb3_active_command() -> list[str]:

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import TINY_EXPERIMENT, Planted
 
 from sb3_active.errors import ConfigError, ExperimentError
 from sb3_active.experiments.experiment import (
@@ -39,7 +40,6 @@ def _config(tmp_path, yaml_text, replace=()):
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    from tests.conftest import TINY_EXPERIMENT
 
     folder = tmp_path_factory.mktemp("exp_safety")
     config = _config(folder, TINY_EXPERIMENT)
@@ -125,12 +125,6 @@ def test_a_second_experiment_process_on_a_seed_folder_fails_at_once(tiny, tmp_pa
 
 
 # --------------------------------------------------------------- 8. CLI resume rebuilds envs from the dataset
-class _Planted:
-    def __init__(self, marker: Path) -> None:
-        self.marker = marker
-
-    def __reduce__(self):
-        return (Path.touch, (self.marker,))
 
 
 def test_a_resumed_online_stage_rebuilds_its_envs_from_the_dataset_and_report_reads_only_json(
@@ -143,14 +137,14 @@ def test_a_resumed_online_stage_rebuilds_its_envs_from_the_dataset_and_report_re
     for name in ("envs.json", ".lock", "env_factories.pkl"):
         (online / name).unlink(missing_ok=True)
     marker = tmp_path / "pwned"
-    (online / "env_factories.pkl").write_bytes(pickle.dumps(_Planted(marker)))
+    (online / "env_factories.pkl").write_bytes(pickle.dumps(Planted(marker)))
     run_experiment(config, root=copy_root, seeds=[0], workers=0, stages=("select",), progress_bar=False)
     assert not marker.exists()
     from sb3_active.experiments.report import write_report
 
     for path in (copy_root / "tiny" / "seed_0").rglob("*"):  # every pickle-bearing file planted
         if path.suffix in (".zip", ".pkl"):
-            path.write_bytes(pickle.dumps(_Planted(marker)))
+            path.write_bytes(pickle.dumps(Planted(marker)))
     write_report(copy_root / "tiny" / "seed_0")
     assert not marker.exists()
 
@@ -225,7 +219,6 @@ def test_sigkill_of_the_parent_kills_its_pretraining_workers(tmp_path):
 
 # ------------------------------------------------------------------------- 8. duplicate keys, value ranges
 def test_duplicate_yaml_keys_are_refused_naming_the_key_and_the_lines(tmp_path):
-    from tests.conftest import TINY_EXPERIMENT
 
     path = tmp_path / "dup.yml"
     path.write_text(TINY_EXPERIMENT.replace("  train_steps: 100\n", "  train_steps: 100\n  budget: 3000\n"))
@@ -245,7 +238,6 @@ def test_duplicate_yaml_keys_are_refused_naming_the_key_and_the_lines(tmp_path):
     ],
 )
 def test_out_of_range_values_are_refused(tmp_path, line, message):
-    from tests.conftest import TINY_EXPERIMENT
 
     path = tmp_path / "range.yml"
     path.write_text(TINY_EXPERIMENT.replace("        batch_size: 32\n", f"        batch_size: 32\n        {line}\n"))

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import pytest
+from helpers import Planted
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
@@ -109,14 +110,6 @@ def test_a_second_process_is_refused_at_once_naming_the_holder_and_a_dead_holder
 
 
 # ------------------------------------------------------------------------------ 2. no pickles on resume
-class _Planted:
-    """Unpickling this writes a marker file: proof that code from the run dir ran."""
-
-    def __init__(self, marker: Path) -> None:
-        self.marker = marker
-
-    def __reduce__(self):
-        return (Path.touch, (self.marker,))
 
 
 def test_resume_rebuilds_declared_envs_and_never_executes_a_planted_pickle(run_copy, tmp_path):
@@ -124,7 +117,7 @@ def test_resume_rebuilds_declared_envs_and_never_executes_a_planted_pickle(run_c
     assert declared["env"]["spec"]["id"] == "Pendulum-v1" and declared["eval_env"]["fixed_reset_seed"] == 0
     assert not (run_copy / "env_factories.pkl").exists()
     marker = tmp_path / "pwned"
-    (run_copy / "env_factories.pkl").write_bytes(pickle.dumps(_Planted(marker)))
+    (run_copy / "env_factories.pkl").write_bytes(pickle.dumps(Planted(marker)))
     selector = ActiveO2O.load(run_copy)  # envs from envs.json
     assert not marker.exists()
     assert selector.lineages[0].eval_env.unwrapped.spec.id == "Pendulum-v1"
@@ -259,7 +252,7 @@ def _planted_model_zip(source: Path, target: Path, marker: Path) -> None:
         members = {name: archive.read(name) for name in archive.namelist()}
     data = json.loads(members["data"])
     data["policy_class"] = {":type:": "<class 'type'>",
-                            ":serialized:": base64.b64encode(cloudpickle.dumps(_Planted(marker))).decode()}
+                            ":serialized:": base64.b64encode(cloudpickle.dumps(Planted(marker))).decode()}
     members["data"] = json.dumps(data).encode()
     with zipfile.ZipFile(target, "w") as archive:
         for name, content in members.items():
@@ -271,7 +264,7 @@ def test_an_edited_state_json_never_chooses_a_file_to_unpickle(run_copy, tmp_pat
     marker = tmp_path / "pwned"
     a = run_copy / "lineages" / "a"
     if plant == "pickle buffer":  # the model saves rows, so the run never wrote a pickled buffer
-        (a / "buffer_it2.pkl").write_bytes(pickle.dumps(_Planted(marker)))
+        (a / "buffer_it2.pkl").write_bytes(pickle.dumps(Planted(marker)))
 
         def edit(state):
             state["lineages"][0].update(buffer_mode="pickle", buffer="buffer_it2.pkl")
