@@ -862,6 +862,12 @@ def _check_hyperparam_value(v: _Validator, key: str, name: str, value: Any, cls:
         elif not isinstance(value, Mapping):
             raise v.error(key, "policy_kwargs must be a string like \"dict(net_arch=[64, 64])\" or a mapping")
         return value
+    if name == "recipe":
+        from sb3_active.offline.recipes import RECIPE_NAMES
+
+        if value not in RECIPE_NAMES:
+            raise v.error(key, f"unknown recipe {value!r}", ", ".join(RECIPE_NAMES))
+        return value
     if name == "noise_type":
         if isinstance(value, str):
             value = value.strip()

@@ -70,6 +70,12 @@ def with_recipes(algorithm: str) -> Callable[[InitT], InitT]:
             init(self, *args, **kwargs)
             self.recipe = recipe
 
+        # the signature that introspection (help(), the YAML validator's list of hyperparameters) sees:
+        # the wrapped constructor's, plus ``recipe``
+        parameters = list(signature.parameters.values())
+        extra = inspect.Parameter("recipe", inspect.Parameter.KEYWORD_ONLY, default="d3rlpy", annotation="str")
+        at = next((k for k, q in enumerate(parameters) if q.kind == q.VAR_KEYWORD), len(parameters))
+        __init__.__signature__ = signature.replace(parameters=[*parameters[:at], extra, *parameters[at:]])  # type: ignore[attr-defined]
         return __init__  # type: ignore[return-value]
 
     return decorate
