@@ -71,8 +71,8 @@ def test_dataset_of_another_env(tmp_path: Path, capsys):
 
 
 def test_run_dir_of_another_config_is_refused(tmp_path: Path, capsys):
+    from sb3_active.experiments.config import load_config
     from sb3_active.experiments.experiment import prepare_run_dir, run_paths
-    from sb3_active.experiments.zoo import load_config
 
     path = write_config(tmp_path, "test/pendulum/other-env-v0")
     config = load_config(path)
@@ -103,8 +103,8 @@ def test_select_before_pretrain(tmp_path: Path, capsys):
 
 
 def test_train_recipe_trains_a_behaviour_policy_then_collects(tmp_path: Path):
+    from sb3_active.experiments.config import load_config
     from sb3_active.experiments.experiment import ensure_dataset
-    from sb3_active.experiments.zoo import load_config
 
     collect = (
         "collect: {policy: train, n_steps: 150, action_noise: 0.1, "

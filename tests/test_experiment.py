@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from sb3_active.errors import ExperimentError
+from sb3_active.experiments.config import load_config
 from sb3_active.experiments.experiment import (
     _selector_kwargs,
     ensure_dataset,
@@ -20,7 +21,6 @@ from sb3_active.experiments.experiment import (
     run_paths,
     select,
 )
-from sb3_active.experiments.zoo import load_config
 
 
 def test_stages_write_the_run_directory_layout(tiny_experiment):

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from sb3_active.errors import ConfigError, ExperimentError
+from sb3_active.experiments.config import load_config
 from sb3_active.experiments.experiment import (
     ensure_dataset,
     prepare_run_dir,
@@ -24,7 +25,6 @@ from sb3_active.experiments.experiment import (
     run_paths,
     validate_candidates,
 )
-from sb3_active.experiments.zoo import load_config
 from sb3_active.locking import RunDirLockedError
 
 
@@ -356,7 +356,7 @@ COLLECTOR = textwrap.dedent(
     import os, sys, time
     import sb3_active.data as data
     from sb3_active.experiments.experiment import ensure_dataset
-    from sb3_active.experiments.zoo import load_config
+    from sb3_active.experiments.config import load_config
 
     real = data.collect
 

@@ -32,7 +32,7 @@ def test_configs_command_writes_them_out(tmp_path: Path, capsys):
     assert main(["configs", "--out", str(tmp_path / "cfg")]) == 0
     assert (tmp_path / "cfg" / "demo.yml").read_text() == "mine"  # kept without --overwrite
     assert "kept" in capsys.readouterr().out
-    from sb3_active.experiments.zoo import load_configs
+    from sb3_active.experiments.config import load_configs
 
     for path in (tmp_path / "cfg").glob("*-medium.yml"):
         assert load_configs(path)

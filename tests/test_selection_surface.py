@@ -37,7 +37,7 @@ def _demo_yaml(tmp_path: Path, rule: str, rule_kwargs: str) -> Path:
     ],
 )
 def test_new_rules_load_from_yaml(tmp_path: Path, rule: str, rule_kwargs: str, params: dict) -> None:
-    from sb3_active.experiments.zoo import load_config
+    from sb3_active.experiments.config import load_config
 
     config = load_config(_demo_yaml(tmp_path, rule, rule_kwargs))
     assert config.rule == rule
@@ -46,7 +46,7 @@ def test_new_rules_load_from_yaml(tmp_path: Path, rule: str, rule_kwargs: str, p
 
 
 def test_new_rules_reject_bad_yaml_parameters(tmp_path: Path) -> None:
-    from sb3_active.experiments.zoo import ConfigError, load_config
+    from sb3_active.experiments.config import ConfigError, load_config
 
     with pytest.raises(ConfigError, match="eta"):
         load_config(_demo_yaml(tmp_path, "halving", "{eta: 1}"))

@@ -10,14 +10,13 @@ import pytest
 from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
-from sb3_active.experiments.zoo import (
+from sb3_active.experiments.build import build_model, resolve_hyperparams
+from sb3_active.experiments.config import (
     ConfigError,
     algorithm_registry,
-    build_model,
     load_config,
     load_configs,
     parse_policy_kwargs,
-    resolve_hyperparams,
 )
 from sb3_active.selection.budget import iterations_in_budget
 from sb3_active.selection.rules import RULES, make_rule

@@ -18,13 +18,12 @@ from stable_baselines3.common.torch_layers import FlattenExtractor
 from torch import nn
 
 from sb3_active.callbacks import SelectionCallback
-from sb3_active.experiments.zoo import (
+from sb3_active.experiments.build import build_model, resolve_hyperparams
+from sb3_active.experiments.config import (
     ConfigError,
     ConfigWarning,
-    build_model,
     load_config,
     parse_policy_kwargs,
-    resolve_hyperparams,
 )
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "rl_zoo"

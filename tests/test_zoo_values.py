@@ -18,7 +18,7 @@ from stable_baselines3 import SAC
 from sb3_active import ActiveO2O
 from sb3_active.errors import BudgetError, ConfigError, LineageError, RunDirError, SB3ActiveError
 from sb3_active.experiments.cli import main
-from sb3_active.experiments.zoo import load_config
+from sb3_active.experiments.config import load_config
 
 BASE = textwrap.dedent(
     """

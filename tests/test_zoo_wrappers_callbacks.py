@@ -17,6 +17,7 @@ import pytest
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_active.errors import ConfigError, ExperimentError
+from sb3_active.experiments.config import FRAME_STACK_CLASS, load_config
 from sb3_active.experiments.experiment import (
     ensure_dataset,
     pretrain_candidates,
@@ -24,7 +25,6 @@ from sb3_active.experiments.experiment import (
     run_paths,
     select,
 )
-from sb3_active.experiments.zoo import FRAME_STACK_CLASS, load_config
 from sb3_active.selection.bank import CurveBank
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "rl_zoo"

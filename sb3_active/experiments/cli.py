@@ -242,7 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # ---------------------------------------------------------------------------- commands
 def _load(args: argparse.Namespace):
-    from sb3_active.experiments.zoo import load_config
+    from sb3_active.experiments.config import load_config
 
     return load_config(args.config, args.name)
 

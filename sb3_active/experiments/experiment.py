@@ -21,6 +21,15 @@ from pathlib import Path
 from typing import Any
 
 from sb3_active.errors import ConfigError, ExperimentError
+from sb3_active.experiments.build import build_model
+from sb3_active.experiments.config import (
+    CandidateSpec,
+    ExperimentConfig,
+    algorithm_registry,
+    build_callbacks,
+    device_problem,
+    resolve_env_wrappers,
+)
 from sb3_active.experiments.layout import (
     UNSMOOTHED_URL,
     RunPaths,
@@ -31,15 +40,6 @@ from sb3_active.experiments.layout import (
     write_json,
 )
 from sb3_active.experiments.parallel import Job, run_jobs
-from sb3_active.experiments.zoo import (
-    CandidateSpec,
-    ExperimentConfig,
-    algorithm_registry,
-    build_callbacks,
-    build_model,
-    device_problem,
-    resolve_env_wrappers,
-)
 
 __all__ = [
     "ExperimentError",
@@ -245,7 +245,8 @@ def _train_behavior_policy(config: ExperimentConfig, path: Path, progress_bar: b
     """Train the behaviour policy of a ``policy: train`` recipe (SB3 online RL), saved at ``path``."""
     from sb3_active.data import make_env
     from sb3_active.data.behavior import train_behavior_policy
-    from sb3_active.experiments.zoo import resolve_hyperparams, stock_algorithms
+    from sb3_active.experiments.build import resolve_hyperparams
+    from sb3_active.experiments.config import stock_algorithms
 
     recipe = config.dataset.collect
     assert recipe is not None and recipe.train is not None

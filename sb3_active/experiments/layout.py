@@ -27,7 +27,7 @@ from sb3_active.errors import ExperimentError
 from sb3_active.storage import atomic_write_json, json_schema_problem, read_json_file
 
 if TYPE_CHECKING:
-    from sb3_active.experiments.zoo import ExperimentConfig
+    from sb3_active.experiments.config import ExperimentConfig
 
 __all__ = [
     "UNSMOOTHED_URL",
