@@ -5,6 +5,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 import sb3_active
 
 
@@ -19,3 +21,13 @@ def test_console_script_help_lists_every_command() -> None:
                          check=True).stdout
     for command in ("run", "pretrain", "select", "report", "bank", "replay", "collect", "datasets"):
         assert command in out
+
+
+def test_every_experiments_name_resolves() -> None:
+    from sb3_active import experiments
+
+    assert set(experiments.__all__) == set(experiments._EXPORTS)
+    for name in experiments.__all__:
+        assert getattr(experiments, name) is not None
+    with pytest.raises(AttributeError, match="no attribute 'no_such_name'"):
+        experiments.no_such_name  # noqa: B018 - the attribute access is the test
