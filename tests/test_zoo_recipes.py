@@ -10,7 +10,8 @@ import gymnasium as gym
 import pytest
 
 from sb3_active.errors import ConfigError
-from sb3_active.experiments.zoo import build_model, load_config
+from sb3_active.experiments.build import build_model
+from sb3_active.experiments.config import load_config
 
 CONFIG = """
 exp:
