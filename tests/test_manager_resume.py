@@ -333,3 +333,34 @@ def test_sigkill_at_random_instants_keeps_the_run_consistent(script, tmp_path):
     assert ledger.spent <= module.BUDGET and len(history) == selector.manager.state.n_iterations
     assert not (run_dir / "inflight.json").exists()
     assert selector.best["value"] == max(h["value"] for h in history)
+
+
+def test_a_run_dir_written_before_the_run_dir_split_resumes_to_the_uninterrupted_run(tmp_path):
+    """``tests/fixtures/run_dir_v1`` was written by the code before issue 19's run-dir split (stopped after two
+    committed iterations): it resumes, and ends as an uninterrupted run of today's code does, every file of the
+    same names and every record with the same keys in the same order."""
+    fixtures = __import__("pathlib").Path(__file__).parent / "fixtures"
+    spec = importlib.util.spec_from_file_location("make_run_dir_v1", fixtures / "make_run_dir_v1.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    old = tmp_path / "old"
+    shutil.copytree(fixtures / "run_dir_v1", old)
+    before = json.loads((old / "history.json").read_text())
+    assert len(before) == module.STOP_AFTER
+    resumed = ActiveO2O.load(old)
+    resumed.learn(module.BUDGET)
+    resumed.close()
+    fresh = module.make_selector(tmp_path / "fresh")
+    fresh.learn(module.BUDGET)
+    fresh.close()
+    assert _deterministic(resumed.history) == _deterministic(fresh.history)
+    assert _deterministic(resumed.history[: len(before)]) == _deterministic(before)
+    written = [json.loads((d / "history.json").read_text()) for d in (old, fresh.run_dir)]
+    assert [list(r) for r in written[0]] == [list(r) for r in written[1]] == [list(r) for r in before] + [
+        list(before[0])
+    ] * (len(written[1]) - len(before))
+    states = [json.loads((d / "state.json").read_text()) for d in (old, fresh.run_dir)]
+    assert list(states[0]) == list(states[1]) and states[0]["best"] == states[1]["best"]
+    files = [sorted(str(p.relative_to(d)) for p in d.rglob("*") if p.is_file() and p.name != ".lock")
+             for d in (old, fresh.run_dir)]
+    assert files[0] == files[1]
