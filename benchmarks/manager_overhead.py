@@ -127,7 +127,7 @@ def paper_scale_components(
 
     from sb3_active.callbacks import BudgetLedger
     from sb3_active.offline import set_offline_data
-    from sb3_active.online.checks import resolve_env_factories
+    from sb3_active.online.envs import resolve_env_factories
     from sb3_active.online.evaluation import EvaluationProtocol
     from sb3_active.online.lineage import Lineage
     from sb3_active.selection.rules import make_rule

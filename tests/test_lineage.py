@@ -1,6 +1,6 @@
 """The online stage's lineage modules, one at a time: RNG streams (``online.rng``), the evaluation
-protocol (``online.evaluation``), candidate and env checks (``online.checks``), buffer-row snapshots
-(``online.lineage``) and curve recording (``online.recording``)."""
+protocol (``online.evaluation``), candidate checks (``online.checks``), env checks (``online.envs``),
+fingerprints (``online.fingerprints``), buffer-row snapshots (``online.lineage``) and curve recording (``online.recording``)."""
 
 from __future__ import annotations
 
@@ -14,15 +14,10 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_active.errors import LineageError
-from sb3_active.online.checks import (
-    class_path,
-    import_class,
-    lineage_names,
-    make_checked_env,
-    policy_fingerprint,
-    resolve_env_factories,
-)
+from sb3_active.online.checks import lineage_names
+from sb3_active.online.envs import make_checked_env, resolve_env_factories
 from sb3_active.online.evaluation import EvaluationProtocol, max_episode_steps, run_evaluation
+from sb3_active.online.fingerprints import class_path, import_class, policy_fingerprint
 from sb3_active.online.lineage import (
     filled_rows,
     load_buffer_rows,

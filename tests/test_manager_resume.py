@@ -22,7 +22,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_active import ActiveO2O
 from sb3_active.callbacks import BudgetLedger
 from sb3_active.errors import RunDirError
-from sb3_active.online.checks import resolve_env_factories
+from sb3_active.online.envs import resolve_env_factories
 from sb3_active.online.evaluation import EvaluationProtocol
 from sb3_active.online.lineage import Lineage
 

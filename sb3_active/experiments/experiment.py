@@ -111,7 +111,7 @@ def prepare_run_dir(config: ExperimentConfig, paths: RunPaths, seed: int, data: 
 
     :raises ExperimentError: when the run dir holds candidates of another config, or another dataset
     """
-    from sb3_active.online.checks import dataset_fingerprint, fingerprint_differences
+    from sb3_active.online.fingerprints import dataset_fingerprint, fingerprint_differences
     from sb3_active.storage import read_json_file
 
     record = {
@@ -400,7 +400,7 @@ def online_iterations(config: ExperimentConfig, data: Any) -> tuple[int, int]:
 
     :raises BudgetError: the budget cannot pay for what the rule needs
     """
-    from sb3_active.online.checks import dataset_env_factories
+    from sb3_active.online.envs import dataset_env_factories
     from sb3_active.online.evaluation import EvaluationProtocol
     from sb3_active.selection.budget import check_budget
 
@@ -685,7 +685,7 @@ def load_pretrained(config: ExperimentConfig, paths: RunPaths, data: Any, names:
 
 # ---------------------------------------------------------------------------- online stage
 def _selector_kwargs(config: ExperimentConfig, seed: int, paths: RunPaths, data: Any) -> dict[str, Any]:
-    from sb3_active.online.checks import dataset_env_factories
+    from sb3_active.online.envs import dataset_env_factories
 
     train_env, eval_env = dataset_env_factories(data, config.fixed_reset_seed)
     return {
@@ -730,7 +730,7 @@ def select(
                 "again (the pretrained candidates are kept)."
             )
         # the envs come from the dataset, as when the stage started: nothing in the run dir is unpickled
-        from sb3_active.online.checks import dataset_env_factories
+        from sb3_active.online.envs import dataset_env_factories
 
         train_env, eval_env = dataset_env_factories(data, config.fixed_reset_seed)
         selector = ActiveO2O.load(
@@ -773,7 +773,7 @@ def record_lineage_job(
     """
     from sb3_active.callbacks.user import copy_for_lineage
     from sb3_active.offline import set_offline_data
-    from sb3_active.online.checks import dataset_env_factories
+    from sb3_active.online.envs import dataset_env_factories
     from sb3_active.online.lineage import safe_dirname
     from sb3_active.online.recording import record_lineage
 
@@ -933,7 +933,7 @@ def _bank_pseudo_value(config: ExperimentConfig, seed: int, paths: RunPaths, dat
     """v_R for a curve bank: the online stage's measurement if it made one, else measured once and kept
     in ``bank/pseudo_value.json`` (its transitions are outside the budget, as the live run's)."""
     from sb3_active.errors import RunDirError
-    from sb3_active.online.checks import dataset_env_factories
+    from sb3_active.online.envs import dataset_env_factories
     from sb3_active.online.evaluation import pseudo_value_record
     from sb3_active.storage import read_json_file
 

@@ -37,21 +37,16 @@ from sb3_active.callbacks.tensorboard import LineageTensorBoardCallback
 from sb3_active.errors import LineageError, RunDirError
 from sb3_active.locking import lock_run_dir
 from sb3_active.numbers import is_finite_number, is_whole_number
-from sb3_active.online.checks import (
-    EnvFactory,
-    check_model,
-    class_path,
-    dataset_fingerprint,
-    declare_env,
-    declared_env_factory,
-    fingerprint_differences,
-    lineage_names,
-    make_checked_env,
-    offline_data_of,
-    policy_fingerprint,
-    resolve_env_factories,
-)
+from sb3_active.online.checks import check_model, lineage_names, offline_data_of
+from sb3_active.online.envs import EnvFactory, make_checked_env, resolve_env_factories, spec_json
+from sb3_active.online.envstore import load_env_factories, save_env_factories
 from sb3_active.online.evaluation import EvaluationProtocol, max_episode_steps
+from sb3_active.online.fingerprints import (
+    check_offline_fingerprints,
+    class_path,
+    offline_fingerprints,
+    policy_fingerprint,
+)
 from sb3_active.online.lineage import Lineage
 from sb3_active.online.manager import (
     RUN_FORMAT,
@@ -64,7 +59,7 @@ from sb3_active.online.manager import (
 )
 from sb3_active.online.recording import record_curve_bank, record_lineage
 from sb3_active.selection.rules import SelectionRule, make_rule
-from sb3_active.storage import atomic_write_bytes, atomic_write_json, read_json_file
+from sb3_active.storage import read_json_file
 from sb3_active.threads import learn_threads
 
 __all__ = ["ActiveO2O", "LineageError", "RunDirError", "record_curve_bank", "record_lineage"]
@@ -118,45 +113,6 @@ def _check_arguments(
             f"pseudo_value (v_R, the random policy's value) must be a finite number, or None to measure it; got "
             f"{pseudo_value!r}."
         )
-
-
-def _spec_json(env: Any) -> str | None:
-    """The env's ``EnvSpec`` as JSON (id, time limit, kwargs, wrappers), if it has a serialisable one."""
-    try:
-        return None if env.spec is None else env.spec.to_json()
-    except (ValueError, TypeError):  # kwargs or wrappers that JSON cannot hold
-        return None
-
-
-def _offline_fingerprints(offline: Sequence[Any]) -> list[dict[str, Any] | None]:
-    """``checks.dataset_fingerprint`` of each lineage's offline data (computed once per data object)."""
-    seen: dict[int, dict[str, Any]] = {}
-    out: list[dict[str, Any] | None] = []
-    for data in offline:
-        if data is None:
-            out.append(None)
-            continue
-        if id(data) not in seen:
-            seen[id(data)] = dataset_fingerprint(data)
-        out.append(seen[id(data)])
-    return out
-
-
-def _check_offline_fingerprints(
-    run_dir: Path, saved: Mapping[str, Any], current: Sequence[dict[str, Any] | None], names: Sequence[str]
-) -> None:
-    """Refuse to resume on offline data other than the data the run started with (e.g. a dataset rewritten
-    under the same id). Run dirs written before fingerprints were recorded are not checked."""
-    for name, before, now in zip(names, saved.get("offline_fingerprints") or [], current):
-        if before is None or now is None:
-            continue
-        diff = fingerprint_differences(before, now)
-        if diff:
-            raise RunDirError(
-                f"lineage '{name}' of the run in '{run_dir}' was fine-tuned with dataset '{before.get('dataset_id')}' "
-                f"as it was when the run started; the data given now differs ({diff}). Fix: restore that dataset "
-                "(or pass the same OfflineData as offline_data=), or start a new run_dir."
-            )
 
 
 class ActiveO2O:
@@ -268,7 +224,7 @@ class ActiveO2O:
             "offline_datasets": [
                 None if d is None else str(getattr(d, "dataset_id", "<in-memory>")) for d in offline
             ],
-            "offline_fingerprints": _offline_fingerprints(offline),
+            "offline_fingerprints": offline_fingerprints(offline),
             "keep_policies": bool(keep_policies),
             # only when set: the configs of runs made before the option compare equal
             **({"evaluate_pretrained": True} if evaluate_pretrained else {}),
@@ -292,7 +248,7 @@ class ActiveO2O:
                     "or ActiveO2O.load(run_dir) to resume that run."
                 )
             config["budget"] = saved_config.get("budget")
-            _check_offline_fingerprints(run_dir, saved_config, config["offline_fingerprints"], names)
+            check_offline_fingerprints(run_dir, saved_config, config["offline_fingerprints"], names)
         resuming = (run_dir / "state.json").exists() or bool(run_progress(run_dir))
         if resuming:
             state = read_state(run_dir)  # refused, with the way to recover, when missing or unreadable
@@ -312,7 +268,7 @@ class ActiveO2O:
                 )
                 for i, m in enumerate(items)
             ]
-            self._save_factories(run_dir, env_factory, eval_factory)
+            save_env_factories(run_dir, env_factory, eval_factory)
         self._setup(
             run_dir, config, lineages, selection_rule, pseudo_value, callbacks, tensorboard_log, verbose
         )
@@ -346,8 +302,8 @@ class ActiveO2O:
                 )
             return (
                 None if probe.spec is None else probe.spec.id,
-                _spec_json(probe),
-                _spec_json(eval_probe),
+                spec_json(probe),
+                spec_json(eval_probe),
             )
         finally:
             probe.close()
@@ -369,45 +325,6 @@ class ActiveO2O:
                 f"version {RUN_VERSION}. Fix: start a new run_dir."
             )
         return config
-
-    @staticmethod
-    def _save_factories(run_dir: Path, env_factory: EnvFactory, eval_factory: EnvFactory) -> None:
-        """Store the envs for ``load``: declared as JSON (``envs.json``) when they can be, else pickled.
-
-        ``envs.json`` holds each env's ``EnvSpec`` (id, kwargs, time limit, wrappers) and its reset
-        seed, rebuilt on load without running code from the run dir (``checks.build_declared_env``).
-        Factories that cannot be declared (unregistered env classes, wrappers that do not record
-        their arguments) are pickled into ``env_factories.pkl``, which ``load`` opens only with
-        ``trust_pickles=True``.
-        """
-        declared = {"env": declare_env(env_factory), "eval_env": declare_env(eval_factory)}
-        atomic_write_json(run_dir / "envs.json", {"format": "sb3-active/envs", **declared})
-        if declared["env"] is not None and declared["eval_env"] is not None:
-            (run_dir / "env_factories.pkl").unlink(missing_ok=True)
-            return
-        import io
-
-        import cloudpickle
-
-        from sb3_active.data import OfflineData
-
-        class FactoryPickler(cloudpickle.Pickler):
-            def reducer_override(self, obj: Any) -> Any:
-                if isinstance(obj, OfflineData):
-                    raise TypeError("an env factory holds an OfflineData (a run dir never stores datasets)")
-                return super().reducer_override(obj)
-
-        buffer = io.BytesIO()
-        try:
-            FactoryPickler(buffer).dump((env_factory, eval_factory))
-        except Exception as exc:  # noqa: BLE001 - any pickling failure means: pass env= to load()
-            warnings.warn(
-                f"the env factories cannot be declared as JSON nor pickled ({exc}); ActiveO2O.load({str(run_dir)!r}) "
-                "will need env= and eval_env=.",
-                stacklevel=3,
-            )
-            return
-        atomic_write_bytes(run_dir / "env_factories.pkl", buffer.getvalue())
 
     def _setup(
         self,
@@ -486,12 +403,12 @@ class ActiveO2O:
                 )
             state = read_state(run_dir)
             names = config["names"]
-            env_factory, eval_factory = cls._load_env_factories(run_dir, config, env, eval_env, trust_pickles)
+            env_factory, eval_factory = load_env_factories(run_dir, config, env, eval_env, trust_pickles)
         except BaseException:
             lock.release()
             raise
         data = cls._offline_data_for(names, config["offline_datasets"], offline_data)
-        _check_offline_fingerprints(run_dir, config, _offline_fingerprints(data), names)
+        check_offline_fingerprints(run_dir, config, offline_fingerprints(data), names)
         protocol = EvaluationProtocol(config["eval_steps"], config["eval_episodes"], config["deterministic"])
         rule = make_rule(config["rule"]["name"], **config["rule"]["params"])
         if keep_policies is not None:
@@ -528,48 +445,6 @@ class ActiveO2O:
             config["log_interval"],
             names=config["names"],
         )
-
-    @staticmethod
-    def _load_env_factories(
-        run_dir: Path, config: Mapping[str, Any], env: Any, eval_env: Any, trust_pickles: bool
-    ) -> tuple[EnvFactory, EnvFactory]:
-        """The run's env factories: given, declared (``envs.json``), or unpickled when trusted."""
-        if env is not None:
-            return resolve_env_factories(env, eval_env, config["fixed_reset_seed"])
-        declared_file = run_dir / "envs.json"
-        declared: dict[str, Any] = {}
-        if declared_file.exists():
-            declared = read_json_file(declared_file, "the run's env declarations", "pass env= and eval_env=.")
-        if declared.get("env") is not None and (eval_env is not None or declared.get("eval_env") is not None):
-            env_factory = declared_env_factory(declared["env"])
-            if eval_env is not None:
-                return env_factory, resolve_env_factories(env_factory, eval_env, None)[1]
-            return env_factory, declared_env_factory(declared["eval_env"])
-        pickled = run_dir / "env_factories.pkl"
-        if not pickled.exists():
-            raise RunDirError(
-                f"'{run_dir}' holds no env declaration (envs.json) nor env factories. "
-                "Fix: ActiveO2O.load(run_dir, env=..., eval_env=...)."
-            )
-        if not trust_pickles:
-            raise RunDirError(
-                f"the run's env factories are custom code, kept only as a pickle ('{pickled}'); unpickling runs "
-                "whatever code that file names, so ActiveO2O.load never does it unasked. Fix: pass the envs "
-                "again, ActiveO2O.load(run_dir, env=..., eval_env=...), or trust_pickles=True if you trust "
-                "everyone who could write to this run directory."
-            )
-        import cloudpickle
-
-        try:
-            env_factory, eval_factory = cloudpickle.loads(pickled.read_bytes())
-        except Exception as exc:  # noqa: BLE001 - a truncated or foreign pickle: one clear error
-            raise RunDirError(
-                f"'{pickled}' cannot be unpickled ({type(exc).__name__}: {str(exc)[:200]}). "
-                "Fix: ActiveO2O.load(run_dir, env=..., eval_env=...)."
-            ) from None
-        if eval_env is not None:
-            eval_factory = resolve_env_factories(env_factory, eval_env, None)[1]
-        return env_factory, eval_factory
 
     @staticmethod
     def _offline_data_for(names: list[str], dataset_ids: list[str | None], offline_data: Any) -> list[Any]:

@@ -55,7 +55,8 @@ from sb3_active.callbacks.schedule import LineageProgressCallback
 from sb3_active.callbacks.user import start_iteration
 from sb3_active.errors import LineageError, RunDirError
 from sb3_active.offline import set_offline_data
-from sb3_active.online.checks import EnvFactory, make_checked_env, offline_data_of
+from sb3_active.online.checks import offline_data_of
+from sb3_active.online.envs import EnvFactory, make_checked_env
 from sb3_active.online.evaluation import Evaluation, EvaluationProtocol, run_evaluation
 from sb3_active.online.rng import (
     KEY_EVAL,

@@ -55,8 +55,9 @@ from sb3_active.callbacks.selection import SelectionCallback
 from sb3_active.callbacks.user import check_user_callbacks, copy_for_lineage, flatten_callbacks
 from sb3_active.errors import CallbackError, DiskFullError, RunDirError, SB3ActiveError
 from sb3_active.offline import set_offline_data
-from sb3_active.online.checks import EnvFactory, import_class
+from sb3_active.online.envs import EnvFactory
 from sb3_active.online.evaluation import EvaluationProtocol, pseudo_value_record
+from sb3_active.online.fingerprints import import_class
 from sb3_active.online.lineage import Lineage, safe_dirname
 from sb3_active.selection.budget import check_budget, iterations_in_budget
 from sb3_active.selection.rules import SelectionRule

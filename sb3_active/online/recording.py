@@ -20,16 +20,10 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_active.callbacks.budget import BudgetLedger
 from sb3_active.errors import LineageError
-from sb3_active.online.checks import (
-    EnvFactory,
-    check_model,
-    class_path,
-    lineage_names,
-    make_checked_env,
-    offline_data_of,
-    resolve_env_factories,
-)
+from sb3_active.online.checks import check_model, lineage_names, offline_data_of
+from sb3_active.online.envs import EnvFactory, make_checked_env, resolve_env_factories
 from sb3_active.online.evaluation import EvaluationProtocol, measure_pseudo_value
+from sb3_active.online.fingerprints import class_path
 from sb3_active.online.lineage import Lineage
 
 if TYPE_CHECKING:
