@@ -58,13 +58,13 @@ from sb3_active.offline import set_offline_data
 from sb3_active.online.envs import EnvFactory
 from sb3_active.online.evaluation import EvaluationProtocol, pseudo_value_record
 from sb3_active.online.fingerprints import import_class
+from sb3_active.online.journal import Journal, interrupted_iteration, lost_transitions
 from sb3_active.online.lineage import Lineage, safe_dirname
 from sb3_active.selection.budget import check_budget, iterations_in_budget
 from sb3_active.selection.rules import SelectionRule
 from sb3_active.selection.state import SelectionState
 from sb3_active.storage import (
     atomic_write,
-    atomic_write_bytes,
     atomic_write_json,
     check_zip_file,
     disk_full,
@@ -87,7 +87,6 @@ __all__ = [
 
 RUN_FORMAT = "sb3-active/run"
 RUN_VERSION = 1
-_JOURNAL_WIDTH = 1024  # bytes of an inflight.json record
 #: the numeric keys of every history record (what resume, the TensorBoard catch-up and the report read)
 HISTORY_NUMBERS = ("lineage", "iteration", "value", "train_transitions", "eval_transitions", "transitions_spent")
 #: members every SB3 model zip holds
@@ -198,15 +197,13 @@ class ActiveSelectionManager:
         self.interruptions: list[dict[str, Any]] = []
         self.commits = 0
         self.complete = False
-        self._journal: dict[str, Any] | None = None
-        self._journal_fd: int | None = None
+        self._journal: Journal | None = None
         #: a finished iteration whose files found no space, kept in memory until :meth:`_persist` saves it
         self._pending: dict[str, Any] | None = None
         #: an iteration is spending transitions (its journal is open and not yet committed)
         self._spending = False
         #: the iteration in progress as state.json records it (a copy of inflight.json's plan, without the count)
         self.inflight: dict[str, Any] | None = None
-        self._journal_time = 0.0
         #: an iteration was interrupted in this process: the in-memory lineage is half-trained
         self.interrupted = False
 
@@ -380,9 +377,9 @@ class ActiveSelectionManager:
                 except OSError:
                     pass
             if disk_full(exc) and not isinstance(exc, SB3ActiveError):  # e.g. a logger writing its events
-                spent = "?" if journal is None else journal["spent"]
+                spent = "?" if journal is None else journal.record["spent"]
                 raise DiskFullError(
-                    f"no space left on a device while iteration {journal and journal['iteration']} of lineage "
+                    f"no space left on a device while iteration {journal and journal.record['iteration']} of lineage "
                     f"'{self.names[i]}' ran ({type(exc).__name__}: {str(exc)[:200]}). Fix: free space (the run dir "
                     f"'{self.run_dir}', its TensorBoard folder, the callbacks' save paths), then resume it "
                     f"(ActiveO2O.load, or the same command again): the {spent} transitions that iteration took "
@@ -409,7 +406,8 @@ class ActiveSelectionManager:
         t1 = time.perf_counter()
         evaluation = lineage.evaluate(ledger, iteration=iteration)
         t2 = time.perf_counter()
-        journal_time, self._journal_time = self._journal_time, 0.0
+        assert self._journal is not None
+        journal_time = self._journal.write_time
         state.record(i, evaluation.value, fine_tuned=fine_tunes)
         best = state.best
         assert best is not None
@@ -546,14 +544,7 @@ class ActiveSelectionManager:
         saved = read_state(self.run_dir)
         self._load_state(saved)
         journal_file = self.run_dir / "inflight.json"
-        marker = self.inflight if isinstance(self.inflight, dict) else None
-        journal: dict[str, Any] | None = None
-        if journal_file.exists():
-            journal = self._read_journal(journal_file, marker)
-        elif marker is not None and marker.get("base_commit") == self.commits:
-            # inflight.json is gone (deleted, lost with a disk) but state.json says an iteration started: its
-            # count is unknown, so the whole planned cost is charged (at most that many were taken)
-            journal = {**marker, "spent": None}
+        journal = interrupted_iteration(journal_file, self.inflight, self.commits)
         self.inflight = None
         if journal is not None:
             if journal.get("base_commit") == self.commits:  # not yet accounted for
@@ -564,13 +555,7 @@ class ActiveSelectionManager:
                         f"{journal['lineage']!r} of {len(self.lineages)}: it was edited. Fix: restore it, or delete it "
                         "to charge the whole planned iteration as lost."
                     )
-                if journal["spent"] is None:
-                    lost = int(journal["planned"])
-                elif journal.get("exact"):
-                    lost = int(journal["spent"])
-                else:  # killed: up to journal_every - 1 transitions after the last journal mark, plus the one in flight
-                    lost = min(int(journal["planned"]), int(journal["spent"]) + self.journal_every)
-                lost = min(lost, self.ledger.remaining)
+                lost = min(lost_transitions(journal, self.journal_every), self.ledger.remaining)
                 entry = {
                     "lineage": int(journal["lineage"]),
                     "name": journal["name"],
@@ -591,35 +576,6 @@ class ActiveSelectionManager:
                 self.interruptions.append(entry)
                 self._commit()
             journal_file.unlink(missing_ok=True)
-
-    def _read_journal(self, path: Path, marker: Mapping[str, Any] | None = None) -> dict[str, Any]:
-        """``inflight.json``, or one clear error saying exactly what deleting it does (``marker``: state.json's
-        record of the iteration in progress, which then charges its whole planned cost)."""
-        try:
-            journal = json.loads(path.read_bytes().decode().strip())
-            for key in ("base_commit", "lineage", "name", "iteration", "planned", "spent"):
-                journal[key]
-            for key in ("base_commit", "lineage", "iteration", "planned", "spent"):
-                int(journal[key])
-            return journal
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            problem = (
-                f"'{path}' (the journal of the iteration a crash interrupted) cannot be read ({type(exc).__name__}: "
-                f"{str(exc)[:200]}), so the transitions that iteration took are unknown."
-            )
-        if marker is not None and marker.get("base_commit") == self.commits:
-            fix = (
-                f"delete it to resume: state.json records that iteration {marker.get('iteration')} of lineage "
-                f"'{marker.get('name')}' started, so its whole planned cost ({marker.get('planned')} transitions, "
-                "at most that many were taken) is then charged to the budget as lost. Or restore the file."
-            )
-        else:  # the iteration was committed (or a run dir written before state.json kept the plan)
-            fix = (
-                "delete it to resume; state.json holds no iteration in progress, so nothing more is charged "
-                "(the iteration it journaled was committed, or the run dir predates that record and its "
-                "transitions, at most one iteration's, go uncharged). Or restore the file."
-            )
-        raise RunDirError(f"{problem} Fix: {fix}") from None
 
     def _state_dict(self) -> dict[str, Any]:
         assert self.state is not None and self.ledger is not None
@@ -750,64 +706,28 @@ class ActiveSelectionManager:
         }
 
     def _journal_open(self, i: int, iteration: int, planned: int) -> None:
-        """Create ``inflight.json`` (atomically) and keep it open for cheap in-place progress updates."""
+        """Open the iteration's journal (``sb3_active.online.journal``) and count the ledger's charges into it."""
         assert self.ledger is not None
-        self._journal = {
-            "base_commit": self.commits,
-            "lineage": i,
-            "name": self.lineages[i].name,
-            "iteration": iteration,
-            "planned": planned,
-            "spent": 0,
-            "journal_every": self.journal_every,
-        }
-        path = atomic_write_bytes(self.run_dir / "inflight.json", self._journal_record())
-        self._journal_fd = os.open(path, os.O_WRONLY)
+        self._journal = Journal.open(
+            self.run_dir / "inflight.json", self.commits, i, self.lineages[i].name, iteration, planned,
+            self.journal_every,
+        )
         # state.json records the plan too (not a commit), before anything is spent: if inflight.json is lost
         # or deleted, resume still knows an iteration started and charges its whole planned cost
-        self.inflight = {k: self._journal[k] for k in ("base_commit", "lineage", "name", "iteration", "planned")}
+        self.inflight = self._journal.plan()
         atomic_write_json(self.run_dir / "state.json", self._state_dict())
-        self.ledger.listeners.append(self._journal_listener)
-
-    def _journal_record(self) -> bytes:
-        # fixed width, so every update overwrites the whole record with one small pwrite: a process
-        # killed at any instant leaves either the old or the new record (the page cache keeps it)
-        record = json.dumps(self._journal).encode()
-        assert len(record) < _JOURNAL_WIDTH, record
-        return record.ljust(_JOURNAL_WIDTH)
-
-    def _journal_listener(self, lineage: int, kind: str, n: int) -> None:
-        journal = self._journal
-        if journal is None:
-            return
-        before = journal["spent"]
-        journal["spent"] = before + n
-        if journal["spent"] // self.journal_every != before // self.journal_every:
-            t0 = time.perf_counter()
-            os.pwrite(self._journal_fd, self._journal_record(), 0)
-            self._journal_time += time.perf_counter() - t0
+        self.ledger.listeners.append(self._journal.listener)
 
     def _journal_mark_exact(self) -> None:
         """Write the journal's exact count in place (no new space needed), for a resume after this process."""
-        if self._journal_fd is None or self._journal is None:
-            return
-        self._journal["exact"] = True
-        try:
-            os.pwrite(self._journal_fd, self._journal_record(), 0)
-        except OSError:
-            pass
+        if self._journal is not None:
+            self._journal.mark_exact()
 
     def _journal_close(self, keep_file: bool = False) -> None:
         assert self.ledger is not None
-        if self._journal_listener in self.ledger.listeners:
-            self.ledger.listeners.remove(self._journal_listener)
-        if self._journal_fd is not None:
-            if keep_file and self._journal is not None:
-                self._journal["exact"] = True  # interrupted in-process: the count is exact
-                os.pwrite(self._journal_fd, self._journal_record(), 0)
-            os.close(self._journal_fd)
-            self._journal_fd = None
-        self._journal = None
+        journal, self._journal = self._journal, None
+        if journal is not None:
+            journal.close(self.ledger, keep_file)
         path = self.run_dir / "inflight.json"
         if not keep_file and path.exists():
             path.unlink()
