@@ -558,7 +558,7 @@ def _pretrained(paths: RunPaths, name: str) -> bool:
     output of a killed run: the candidate is pretrained again (its files are replaced atomically).
     """
     from sb3_active.errors import RunDirError
-    from sb3_active.online.manager import SB3_ZIP
+    from sb3_active.online.rundir import SB3_ZIP
     from sb3_active.storage import check_zip_file, read_json_file
 
     model, info = paths.model_path(name), paths.candidate_file(name)

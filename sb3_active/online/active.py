@@ -48,18 +48,17 @@ from sb3_active.online.fingerprints import (
     policy_fingerprint,
 )
 from sb3_active.online.lineage import Lineage
-from sb3_active.online.manager import (
+from sb3_active.online.manager import ActiveSelectionManager
+from sb3_active.online.recording import record_curve_bank, record_lineage
+from sb3_active.online.rundir import (
     RUN_FORMAT,
     RUN_VERSION,
-    ActiveSelectionManager,
+    RunDir,
     config_differences,
-    read_state,
-    restore_lineages,
-    run_progress,
+    resolved_path,
+    stored_path,
 )
-from sb3_active.online.recording import record_curve_bank, record_lineage
 from sb3_active.selection.rules import SelectionRule, make_rule
-from sb3_active.storage import read_json_file
 from sb3_active.threads import learn_threads
 
 __all__ = ["ActiveO2O", "LineageError", "RunDirError", "record_curve_bank", "record_lineage"]
@@ -74,25 +73,6 @@ def _build_rule(
     if window is not None:
         params["window"] = window
     return make_rule(rule, **params)  # the selection core builds and checks it (an instance: no params)
-
-
-def _stored_path(path: str | os.PathLike | None, run_dir: Path) -> str | None:
-    """``path`` as ``config.json`` stores it: relative to ``run_dir`` when it lies in the run dir's folder
-    (``run_dir`` itself or beside it, e.g. ``<seed dir>/tb`` beside ``<seed dir>/online``), so a run dir
-    moved or copied with its folder resumes writing into its new place; else absolute."""
-    if path is None:
-        return None
-    target, home = Path(os.path.abspath(path)), Path(os.path.abspath(run_dir))
-    if target == home.parent or home.parent in target.parents:
-        return Path(os.path.relpath(target, home)).as_posix()
-    return str(target)
-
-
-def _resolved_path(stored: str | None, run_dir: Path) -> str | None:
-    """A path of ``config.json`` back in this file system: relative ones are relative to ``run_dir``."""
-    if stored is None:
-        return None
-    return stored if os.path.isabs(stored) else os.path.normpath(os.path.join(run_dir, stored))
 
 
 def _check_arguments(
@@ -235,9 +215,9 @@ class ActiveO2O:
         if run_dir is None:
             run_dir = tempfile.mkdtemp(prefix="sb3-active-run-")
         run_dir = Path(run_dir)
-        config["tensorboard_log"] = _stored_path(tensorboard_log, run_dir)
+        config["tensorboard_log"] = stored_path(tensorboard_log, run_dir)
         self._hold_lock(run_dir)  # one writer per run dir: a second process fails here, naming the holder
-        saved_config = self._read_config(run_dir)
+        saved_config = RunDir(run_dir).read_config()
         if saved_config is not None:
             diffs = config_differences(saved_config, config)
             if diffs:
@@ -249,9 +229,9 @@ class ActiveO2O:
                 )
             config["budget"] = saved_config.get("budget")
             check_offline_fingerprints(run_dir, saved_config, config["offline_fingerprints"], names)
-        resuming = (run_dir / "state.json").exists() or bool(run_progress(run_dir))
+        resuming = (run_dir / "state.json").exists() or bool(RunDir(run_dir).progress())
         if resuming:
-            state = read_state(run_dir)  # refused, with the way to recover, when missing or unreadable
+            state = RunDir(run_dir).read_state()  # refused, with the way to recover, when missing or unreadable
             lineages = self._restore_lineages(run_dir, state, config, env_factory, eval_factory, protocol, offline)
         else:
             lineages = [
@@ -308,23 +288,6 @@ class ActiveO2O:
         finally:
             probe.close()
             eval_probe.close()
-
-    @staticmethod
-    def _read_config(run_dir: Path) -> dict[str, Any] | None:
-        path = run_dir / "config.json"
-        if not path.exists():
-            return None
-        config = read_json_file(
-            path, "the run's identity", "restore it from a backup, or start a new run_dir."
-        )
-        if not isinstance(config, dict) or config.get("format") != RUN_FORMAT:
-            raise RunDirError(f"'{path}' is not an sb3-active run config (format {config.get('format') if isinstance(config, dict) else type(config).__name__!r}).")
-        if config.get("version") != RUN_VERSION:
-            raise RunDirError(
-                f"'{path}' was written by run format version {config.get('version')}; this library reads "
-                f"version {RUN_VERSION}. Fix: start a new run_dir."
-            )
-        return config
 
     def _setup(
         self,
@@ -395,13 +358,13 @@ class ActiveO2O:
             run_dir = run_dir / "online"  # the seed folder `sb3-active run` prints: its online stage's run dir
         lock = lock_run_dir(run_dir, "ActiveO2O.load")
         try:
-            config = cls._read_config(run_dir)
-            if config is None or (not (run_dir / "state.json").exists() and not run_progress(run_dir)):
+            config = RunDir(run_dir).read_config()
+            if config is None or (not (run_dir / "state.json").exists() and not RunDir(run_dir).progress()):
                 raise RunDirError(
                     f"'{run_dir}' holds no started sb3-active run (no config.json/state.json). Fix: check the path, "
                     "or start the run with ActiveO2O(models, ..., run_dir=...).learn(budget)."
                 )
-            state = read_state(run_dir)
+            state = RunDir(run_dir).read_state()
             names = config["names"]
             env_factory, eval_factory = load_env_factories(run_dir, config, env, eval_env, trust_pickles)
         except BaseException:
@@ -417,7 +380,7 @@ class ActiveO2O:
         self = cls.__new__(cls)
         self._lock = lock
         self._lock_finalizer = weakref.finalize(self, lock.release)
-        tb = tensorboard_log if tensorboard_log is not None else _resolved_path(config.get("tensorboard_log"), run_dir)
+        tb = tensorboard_log if tensorboard_log is not None else resolved_path(config.get("tensorboard_log"), run_dir)
         self._setup(run_dir, config, lineages, rule, config["pseudo_value"], callbacks, tb, verbose)
         self.manager.resume_from_disk(charge_lost=charge_lost)
         return self
@@ -433,8 +396,7 @@ class ActiveO2O:
         offline: Any,
     ) -> list[Lineage]:
         """The lineages of an interrupted run, read back from ``run_dir`` (the run's seed and log interval)."""
-        return restore_lineages(
-            run_dir,
+        return RunDir(run_dir).restore_lineages(
             state["lineages"],
             config["classes"],
             env_factory,

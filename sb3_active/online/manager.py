@@ -9,39 +9,14 @@ The loop is the selection core's own (``sb3_active.selection.rules``)::
 so a live run makes exactly the choices ``sb3_active.selection.bank.replay`` makes on a curve bank of
 the same lineages. Around it the manager keeps one :class:`~sb3_active.callbacks.BudgetLedger`
 (every transition charged once: training, evaluation, lost to an interruption), saves the best
-policy the moment it is found, and persists the run after every iteration.
-
-Run directory (every file written atomically: temp file, fsync, ``os.replace``)::
-
-    .lock                       the exclusive flock of the process using the run dir (``sb3_active.locking``)
-    config.json                 what the run is: lineage names, classes, policy fingerprints, rule,
-                                step counts, evaluation protocol, seed, env id, budget, offline-data fingerprints
-    envs.json                   the envs declared as JSON (EnvSpec + reset seed), so ``ActiveO2O.load(run_dir)``
-                                needs no env and unpickles nothing
-    env_factories.pkl           only for factories JSON cannot declare: opened by ``load(trust_pickles=True)`` only
-    pseudo_value.json           v_R as measured once (outside the budget; see ``sb3_active.online.evaluation``)
-    state.json                  the commit point: selection state, ledger, history, best, per-lineage manifests
-                                (file names only, checked on resume: see ``manifest_files``), and the plan of
-                                the iteration in progress (so a lost ``inflight.json`` still charges it)
-    history.json                the history alone (a copy of state.json's, for readers)
-    inflight.json               the iteration in progress (lineage, transitions spent so far); absent between iterations
-    lineages/<lineage>/         model_it<t>.zip (weights, optimizers, counters), rng_it<t>.json (RNG streams),
-                                buffer_it<k>.npz for k = 0..t (rows of its online replay buffer each iteration added)
-    best/<lineage>_it<t>.zip    the best policy so far
-    policies/<lineage>/it<t>.zip  every policy, with keep_policies=True
-
-A lineage's new files are written before ``state.json`` names them; a run killed at any instant
-resumes from the last ``state.json``: finished iterations are never repeated, and the interrupted
-one's transitions — read from ``inflight.json``, rounded up to the next journal mark — are charged
-to the ledger as ``lost`` (or, with ``charge_lost=False``, only reported, which reproduces the
-uninterrupted run exactly).
+policy the moment it is found, and persists the run after every iteration in its run directory
+(``sb3_active.online.rundir``: its files, the commit, the readers resume uses; the crash journal:
+``sb3_active.online.journal``).
 """
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -55,88 +30,26 @@ from sb3_active.callbacks.selection import SelectionCallback
 from sb3_active.callbacks.user import check_user_callbacks, copy_for_lineage, flatten_callbacks
 from sb3_active.errors import CallbackError, DiskFullError, RunDirError, SB3ActiveError
 from sb3_active.offline import set_offline_data
-from sb3_active.online.envs import EnvFactory
-from sb3_active.online.evaluation import EvaluationProtocol, pseudo_value_record
-from sb3_active.online.fingerprints import import_class
+from sb3_active.online.evaluation import pseudo_value_record
 from sb3_active.online.journal import Journal, interrupted_iteration, lost_transitions
-from sb3_active.online.lineage import Lineage, safe_dirname
+from sb3_active.online.lineage import Lineage
+from sb3_active.online.rundir import RUN_FORMAT, RUN_VERSION, SB3_ZIP, RunDir
 from sb3_active.selection.budget import check_budget, iterations_in_budget
 from sb3_active.selection.rules import SelectionRule
 from sb3_active.selection.state import SelectionState
 from sb3_active.storage import (
-    atomic_write,
     atomic_write_json,
     check_zip_file,
     disk_full,
     json_schema_problem,
     read_json_file,
-    temp_path,
     to_jsonable,
 )
 
-__all__ = [
-    "RUN_FORMAT",
-    "RUN_VERSION",
-    "ActiveSelectionManager",
-    "RunDirError",
-    "manifest_files",
-    "read_state",
-    "restore_lineages",
-    "run_progress",
-]
+__all__ = ["ActiveSelectionManager", "RunDirError"]
 
-RUN_FORMAT = "sb3-active/run"
-RUN_VERSION = 1
 #: the numeric keys of every history record (what resume, the TensorBoard catch-up and the report read)
 HISTORY_NUMBERS = ("lineage", "iteration", "value", "train_transitions", "eval_transitions", "transitions_spent")
-#: members every SB3 model zip holds
-SB3_ZIP = ("data", "policy.pth")
-
-#: config keys that must match for a run dir to be resumed
-IDENTITY_KEYS = (
-    "names",
-    "classes",
-    "fingerprints",
-    "rule",
-    "train_steps",
-    "eval_steps",
-    "eval_episodes",
-    "deterministic",
-    "seed",
-    "pseudo_value",
-    "pseudo_value_episodes",
-    "fixed_reset_seed",
-    "env_id",
-    "env_spec",
-    "eval_env_spec",
-    "evaluate_pretrained",
-)
-
-
-def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
-    """Human-readable list of the identity keys on which two run configs differ."""
-    diffs = []
-    for key in IDENTITY_KEYS:
-        if saved.get(key) != current.get(key):
-            a, b = json.dumps(saved.get(key)), json.dumps(current.get(key))
-            if key == "fingerprints":
-                a, b = "<weights of the run's pretrained models>", "<weights of the models given now>"
-            diffs.append(f"{key}: run dir has {a[:200]}, given {b[:200]}")
-    return diffs
-
-
-def _link_or_copy(src: Path, dst: Path) -> None:
-    """Place ``src``'s content at ``dst`` atomically (hard link if possible, else copy)."""
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path(dst)
-    tmp.unlink(missing_ok=True)
-    try:
-        os.link(src, tmp)  # the same inode: its content was already written and fsynced
-    except OSError:
-        with open(src, "rb") as f:
-            atomic_write(dst, lambda out: shutil.copyfileobj(f, out))
-        return
-    os.replace(tmp, dst)
 
 
 class ActiveSelectionManager:
@@ -178,6 +91,8 @@ class ActiveSelectionManager:
         self.rule = rule
         self.train_steps = int(train_steps)
         self.run_dir = Path(run_dir)
+        #: the run directory's files (``sb3_active.online.rundir``)
+        self.files = RunDir(self.run_dir)
         self.config = dict(config)
         self.seed = int(seed)
         self.pseudo_value = pseudo_value
@@ -467,10 +382,7 @@ class ActiveSelectionManager:
             if (best[1], best[2]) == (i, iteration):  # found just now: save it before the commit names it
                 self._snapshot_best(i, iteration, float(best[0]))
             if self.keep_policies and fine_tunes:
-                _link_or_copy(
-                    self._model_file(i, iteration),
-                    self.run_dir / "policies" / lineage.dirname / f"it{iteration}.zip",
-                )
+                self.files.keep_policy(lineage.dirname, iteration)
             self.history.append(record)
             inflight, self.inflight = self.inflight, None
             try:
@@ -509,7 +421,7 @@ class ActiveSelectionManager:
         """First ``learn``: write the config, measure v_R, save every lineage's π⁰, commit."""
         config = dict(self.config, budget=int(budget))
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(self.run_dir / "config.json", config)
+        atomic_write_json(self.files.config_file, config)
         self.config = config
         if self.pseudo_value is None:
             self.pseudo_value = self._measured_pseudo_value()
@@ -529,7 +441,7 @@ class ActiveSelectionManager:
     def _measured_pseudo_value(self) -> float:
         """v_R measured on lineage 0's eval env, once per run dir: ``pseudo_value.json`` keeps it (and the
         transitions it took, outside the budget: see ``sb3_active.online.evaluation``) for any restart."""
-        path = self.run_dir / "pseudo_value.json"
+        path = self.files.pseudo_value_file
         wanted = {"episodes": self.pseudo_value_episodes, "seed": self.seed, "eval_env_spec": self.config.get("eval_env_spec")}
         if path.is_file():
             record = read_json_file(path, "the measured v_R", "delete it to measure v_R again.", numbers=("value",))
@@ -541,9 +453,9 @@ class ActiveSelectionManager:
 
     def resume_from_disk(self, charge_lost: bool = True) -> None:
         """Load ``state.json`` (lineages are already rebuilt from its manifests); handle an interrupted iteration."""
-        saved = read_state(self.run_dir)
+        saved = self.files.read_state()
         self._load_state(saved)
-        journal_file = self.run_dir / "inflight.json"
+        journal_file = self.files.inflight_file
         journal = interrupted_iteration(journal_file, self.inflight, self.commits)
         self.inflight = None
         if journal is not None:
@@ -648,52 +560,29 @@ class ActiveSelectionManager:
 
     # ---------------------------------------------------------------------------------- persistence
     def _lineage_dir(self, i: int) -> Path:
-        return self.run_dir / "lineages" / self.lineages[i].dirname
+        return self.files.lineage_dir(self.lineages[i].dirname)
 
     def _model_file(self, i: int, iteration: int) -> Path:
-        return self._lineage_dir(i) / f"model_it{iteration}.zip"
+        return self.files.model_file(self.lineages[i].dirname, iteration)
 
     def _commit(self) -> None:
         """Make everything written so far the run's state (``state.json``), then drop stale files."""
         self.commits += 1
         try:
-            atomic_write_json(self.run_dir / "state.json", self._state_dict())
+            self.files.write_state(self._state_dict())
         except BaseException:
             self.commits -= 1  # not committed: the journal still names this commit as its base
             raise
-        atomic_write_json(self.run_dir / "history.json", self.history)
-        self._drop_stale_files()
-
-    def _drop_stale_files(self) -> None:
+        self.files.write_history(self.history)
         keep_best = None if self.best_record is None else self.best_record["file"]
-        best_dir = self.run_dir / "best"
-        if best_dir.exists():
-            for path in best_dir.iterdir():
-                if path.name != keep_best and not path.name.startswith("."):
-                    path.unlink()
-        for i, manifest in enumerate(self.manifests):
-            if manifest is None:
-                continue
-            folder = self._lineage_dir(i)
-            t = int(manifest["iteration"])
-            for path in folder.glob("*_it*.*"):
-                stem, _, rest = path.name.partition("_it")
-                k = int(rest.split(".")[0]) if rest.split(".")[0].isdigit() else -1
-                stale = (
-                    (stem == "model" and k not in (0, t))  # π⁰ stays: it is what 'random' returns
-                    or (stem == "rng" and k != t)
-                    or (stem == "buffer" and k > t)  # rows of an iteration that was never committed
-                )
-                if stale:
-                    path.unlink()
+        self.files.drop_stale_files(keep_best, self.manifests, [lineage.dirname for lineage in self.lineages])
 
     def _best_name(self, i: int, iteration: int) -> str:
         """The file name (in ``best/``) of π^iteration of lineage ``i`` as the best policy."""
-        return f"{self.lineages[i].dirname}_it{iteration}.zip"
+        return self.files.best_name(self.lineages[i].dirname, iteration)
 
     def _snapshot_best(self, i: int, iteration: int, value: float) -> None:
-        name = self._best_name(i, iteration)
-        _link_or_copy(self._model_file(i, iteration), self.run_dir / "best" / name)
+        name = self.files.snapshot_best(self.lineages[i].dirname, iteration)
         self.best_record = {
             "value": value,
             "lineage": i,
@@ -709,13 +598,13 @@ class ActiveSelectionManager:
         """Open the iteration's journal (``sb3_active.online.journal``) and count the ledger's charges into it."""
         assert self.ledger is not None
         self._journal = Journal.open(
-            self.run_dir / "inflight.json", self.commits, i, self.lineages[i].name, iteration, planned,
+            self.files.inflight_file, self.commits, i, self.lineages[i].name, iteration, planned,
             self.journal_every,
         )
         # state.json records the plan too (not a commit), before anything is spent: if inflight.json is lost
         # or deleted, resume still knows an iteration started and charges its whole planned cost
         self.inflight = self._journal.plan()
-        atomic_write_json(self.run_dir / "state.json", self._state_dict())
+        self.files.write_state(self._state_dict())
         self.ledger.listeners.append(self._journal.listener)
 
     def _journal_mark_exact(self) -> None:
@@ -728,7 +617,7 @@ class ActiveSelectionManager:
         journal, self._journal = self._journal, None
         if journal is not None:
             journal.close(self.ledger, keep_file)
-        path = self.run_dir / "inflight.json"
+        path = self.files.inflight_file
         if not keep_file and path.exists():
             path.unlink()
 
@@ -762,11 +651,11 @@ class ActiveSelectionManager:
             lineage,
             iteration,
         ):
-            return self.run_dir / "best" / self.best_record["file"]
+            return self.files.best_dir / self.best_record["file"]
         manifest = self.manifests[lineage]
         if iteration == 0 or (manifest is not None and int(manifest["iteration"]) == iteration):
             return self._model_file(lineage, iteration)
-        kept = self.run_dir / "policies" / self.lineages[lineage].dirname / f"it{iteration}.zip"
+        kept = self.files.kept_policy_file(self.lineages[lineage].dirname, iteration)
         if kept.is_file():
             return kept
         raise RunDirError(
@@ -799,180 +688,3 @@ class ActiveSelectionManager:
     def close(self) -> None:
         for lineage in self.lineages:
             lineage.close()
-
-
-_STATE_FIX = "restore state.json from a backup, or start a new run_dir."
-
-
-def manifest_files(index: int, manifest: Any, name: str | None = None) -> dict[str, str]:
-    """The lineage folder and file names a committed manifest may name: exactly those a run writes.
-
-    ``state.json`` is plain JSON, yet it names the files resume loads, and two of them are unpickled (the
-    model zip's ``cloudpickle`` entries, a ``pickle``-mode replay buffer). So no name is taken from it as
-    given: the folder must be the lineage's own (``lineages/<safe name>``), and each file the one
-    :meth:`Lineage.save` writes for the manifest's iteration in that folder (no other name, no ``..``, no
-    absolute path). The buffer's mode is cross-checked against the model's buffer in ``Lineage.restore``.
-
-    :param name: the lineage's name in ``config.json`` (the manifest must carry the same)
-    :raises RunDirError: a manifest naming anything else (an edited ``state.json``)
-    """
-    where = f"'state.json' (the run's commit point): the manifest of lineage {index}"
-    if not isinstance(manifest, dict):
-        raise RunDirError(f"{where} is not an object ({str(manifest)[:80]!r}). Fix: {_STATE_FIX}")
-    for key in ("name", "dirname", "iteration", "model", "rng", "buffer", "buffer_mode", "num_timesteps"):
-        if key not in manifest:
-            raise RunDirError(f"{where} has no key {key!r}. Fix: {_STATE_FIX}")
-    t = manifest["iteration"]
-    if isinstance(t, bool) or not isinstance(t, int) or t < 0:
-        raise RunDirError(f"{where} has iteration {str(t)[:40]!r}, not an integer >= 0. Fix: {_STATE_FIX}")
-    if not isinstance(manifest["name"], str) or (name is not None and manifest["name"] != name):
-        raise RunDirError(
-            f"{where} names lineage {str(manifest['name'])[:60]!r}, but config.json names it {name!r}. "
-            f"Fix: {_STATE_FIX}"
-        )
-    mode = manifest["buffer_mode"]
-    if mode not in ("rows", "pickle"):
-        raise RunDirError(
-            f"{where} has buffer_mode {str(mode)[:40]!r} (a run writes 'rows' or 'pickle'). Fix: {_STATE_FIX}"
-        )
-    expected = {
-        "dirname": safe_dirname(index, manifest["name"]),
-        "model": f"model_it{t}.zip",
-        "rng": f"rng_it{t}.json",
-        "buffer": f"buffer_it{t}.{'npz' if mode == 'rows' else 'pkl'}",
-    }
-    for key, value in expected.items():
-        if manifest[key] != value:
-            raise RunDirError(
-                f"{where} names {str(manifest[key])[:120]!r} as its {key}; a run writes {value!r} there (inside "
-                f"lineages/{expected['dirname']}/), and resume opens no other file, since loading one may unpickle "
-                f"its content. Fix: {_STATE_FIX}"
-            )
-    return expected
-
-
-def restore_lineages(
-    run_dir: Path,
-    manifests: Sequence[Mapping[str, Any]],
-    classes: Sequence[str],
-    env_factory: EnvFactory,
-    eval_env_factory: EnvFactory,
-    protocol: EvaluationProtocol,
-    seed: int,
-    offline_data: Sequence[Any],
-    log_interval: int = 4,
-    names: Sequence[str] | None = None,
-) -> list[Lineage]:
-    """Rebuild every lineage from the manifests of a committed ``state.json`` (their file names checked by
-    :func:`manifest_files` first: nothing a manifest names outside the lineage's own files is opened).
-
-    :param names: the lineage names of ``config.json`` (checked against the manifests)
-    """
-    if not isinstance(manifests, list) or len(manifests) != len(classes):
-        raise RunDirError(
-            f"'{run_dir / 'state.json'}' (the run's commit point) holds "
-            f"{len(manifests) if isinstance(manifests, list) else 'no list of'} lineage manifests for the "
-            f"{len(classes)} lineages of config.json. Fix: {_STATE_FIX}"
-        )
-    for i, manifest in enumerate(manifests):
-        manifest_files(i, manifest, None if names is None else names[i])
-    lineages = []
-    for i, (manifest, cls_path) in enumerate(zip(manifests, classes)):
-        folder = run_dir / "lineages" / manifest["dirname"]
-        check_lineage_files(folder, manifest)
-        try:
-            lineage = Lineage.restore(
-                folder,
-                manifest,
-                import_class(cls_path),
-                i,
-                env_factory,
-                eval_env_factory,
-                protocol,
-                seed,
-                offline_data=offline_data[i],
-                log_interval=log_interval,
-            )
-        except RunDirError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - one clear error naming the lineage's files, not a traceback
-            raise RunDirError(
-                f"lineage '{manifest.get('name')}' cannot be restored from '{folder}' ({type(exc).__name__}: "
-                f"{str(exc)[:300]}). Its files passed the integrity checks, so they were written by another "
-                "library version or edited. Fix: restore the folder from a backup, or start a new run_dir."
-            ) from None
-        lineages.append(lineage)
-    return lineages
-
-
-def check_lineage_files(folder: Path, manifest: Mapping[str, Any]) -> None:
-    """Refuse, naming the file, a lineage whose committed files are missing, truncated or corrupt."""
-    fix = "restore it from a backup, or start a new run_dir (a committed file cannot be rebuilt)."
-    t = int(manifest["iteration"])
-    check_zip_file(
-        folder / manifest["model"], f"model of lineage '{manifest['name']}' after iteration {t}", fix, require=SB3_ZIP
-    )
-    rng = read_json_file(folder / manifest["rng"], f"RNG streams of lineage '{manifest['name']}'", fix)
-    if not isinstance(rng, dict) or "rng" not in rng:
-        raise RunDirError(f"'{folder / manifest['rng']}' is not an RNG-stream file (no 'rng' key). Fix: {fix}")
-    if manifest["buffer_mode"] == "rows":
-        for k in range(t + 1):
-            check_zip_file(
-                folder / f"buffer_it{k}.npz", f"replay-buffer rows of iteration {k}", fix, require=("__rows__.npy",)
-            )
-    elif not (folder / manifest["buffer"]).is_file():
-        raise RunDirError(f"'{folder / manifest['buffer']}' (the replay buffer) is missing. Fix: {fix}")
-
-
-def run_progress(run_dir: str | os.PathLike[str]) -> list[str]:
-    """Files showing that a run has spent budget past its start (finished iterations, best policy, journal).
-
-    A run killed before its first commit leaves only ``config.json`` and the π⁰ files (``model_it0``,
-    ``rng_it0``, ``buffer_it0``): nothing spent on iterations, so it may start again.
-    """
-    run_dir = Path(run_dir)
-    found = [name for name in ("history.json", "inflight.json") if (run_dir / name).exists()]
-    best = run_dir / "best"
-    if best.is_dir() and any(not p.name.startswith(".") for p in best.iterdir()):
-        found.append("best/")
-    lineages = run_dir / "lineages"
-    if lineages.is_dir():
-        for path in sorted(lineages.glob("*/*_it*.*")):
-            k = path.name.partition("_it")[2].split(".")[0]
-            if k.isdigit() and int(k) >= 1:
-                found.append(str(path.relative_to(run_dir)))
-                break
-    return found
-
-
-def read_state(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
-    """The committed ``state.json`` of a run dir, or one clear error with the way to recover.
-
-    :raises RunDirError: missing while the run has progress (:func:`run_progress`), unreadable, or another format
-    """
-    run_dir = Path(run_dir)
-    path = run_dir / "state.json"
-    progress = run_progress(run_dir)
-    spent = ""
-    history = run_dir / "history.json"
-    if history.is_file():
-        try:
-            records = json.loads(history.read_text())
-            if records:
-                spent = f" It had finished {len(records)} iterations ({records[-1].get('transitions_spent')} transitions)."
-        except (OSError, ValueError, AttributeError):
-            pass
-    fix = (
-        "state.json is the run's commit point (selection state, budget ledger, lineage manifests) and cannot be "
-        "rebuilt from the other files: restore it from a backup (e.g. a copy of the whole run dir), or start a new "
-        "run_dir (that run's budget would be spent again)." + spent
-    )
-    if not path.exists():
-        raise RunDirError(
-            f"'{path}' is missing but the run has made progress ({', '.join(progress[:3])} exist); resuming would "
-            f"silently restart it and forget the budget already spent. Fix: {fix}"
-        )
-    state = read_json_file(path, "the run's commit point", fix)
-    if not isinstance(state, dict) or state.get("format") != RUN_FORMAT:
-        raise RunDirError(f"'{path}' is not an {RUN_FORMAT} state file. Fix: {fix}")
-    return state
