@@ -58,15 +58,18 @@ from stable_baselines3.common.callbacks import (
 )
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_active.callbacks.selection import SelectionCallback
 from sb3_active.errors import CallbackError
 
 __all__ = [
     "PATH_ATTRIBUTES",
     "callback_tree",
+    "callbacks_of_call",
     "check_user_callbacks",
     "copy_for_lineage",
     "find_env",
     "flatten_callbacks",
+    "split_callbacks",
     "start_iteration",
 ]
 
@@ -250,3 +253,41 @@ def copy_for_lineage(callback: BaseCallback, dirname: str) -> BaseCallback:
             if isinstance(value, (str, os.PathLike)):
                 setattr(node, name, os.path.join(os.fspath(value), dirname))
     return clone
+
+
+def split_callbacks(callbacks: Any) -> tuple[list[SelectionCallback], list[BaseCallback]]:
+    """One callback, a list or a ``CallbackList`` -> (run-level, SB3) callbacks; refuse anything else."""
+    items = flatten_callbacks(callbacks)
+    others = [c for c in items if not isinstance(c, (SelectionCallback, BaseCallback))]
+    if others:
+        raise CallbackError(
+            f"callbacks must be SelectionCallback or SB3 BaseCallback instances, got {type(others[0]).__name__}."
+        )
+    sb3 = [c for c in items if isinstance(c, BaseCallback)]
+    check_user_callbacks(sb3)
+    return [c for c in items if isinstance(c, SelectionCallback)], sb3
+
+
+def callbacks_of_call(
+    callback: Any, names: Sequence[str]
+) -> tuple[list[SelectionCallback], list[BaseCallback], dict[int, list[BaseCallback]]]:
+    """``learn``'s ``callback`` -> (run-level, every lineage's, ``{lineage index: its own}``), all checked
+    (``names``: the run's lineage names, index order)."""
+    if not isinstance(callback, Mapping):
+        return (*split_callbacks(callback), {})
+    unknown = [name for name in callback if name not in names]
+    if unknown:
+        raise CallbackError(
+            f"callback= maps lineage names this run does not have: {unknown}. Its lineages: {list(names)}. "
+            "Fix: key the mapping by lineage name (the keys of the models mapping, or ActiveO2O.models)."
+        )
+    own: dict[int, list[BaseCallback]] = {}
+    for name, value in callback.items():
+        selection, sb3 = split_callbacks(value)
+        if selection:
+            raise CallbackError(
+                f"callback=: {type(selection[0]).__name__} under lineage '{name}' is a SelectionCallback, which "
+                "sees the whole run. Fix: pass it outside the mapping (callback=[..., selection_callback])."
+            )
+        own[list(names).index(name)] = sb3
+    return [], [], own

@@ -27,8 +27,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_active.callbacks.budget import BudgetLedger
 from sb3_active.callbacks.selection import SelectionCallback
-from sb3_active.callbacks.user import check_user_callbacks, copy_for_lineage, flatten_callbacks
-from sb3_active.errors import CallbackError, DiskFullError, RunDirError, SB3ActiveError
+from sb3_active.callbacks.user import callbacks_of_call, copy_for_lineage, split_callbacks
+from sb3_active.errors import DiskFullError, RunDirError, SB3ActiveError
 from sb3_active.offline import set_offline_data
 from sb3_active.online.evaluation import pseudo_value_record
 from sb3_active.online.journal import Journal, interrupted_iteration, lost_transitions
@@ -99,7 +99,7 @@ class ActiveSelectionManager:
         self.pseudo_value_episodes = int(pseudo_value_episodes)
         self.keep_policies = keep_policies
         self.journal_every = max(1, int(journal_every))
-        self.selection_callbacks, self.sb3_callbacks = self._split_callbacks(callbacks)
+        self.selection_callbacks, self.sb3_callbacks = split_callbacks(callbacks)
         #: the SB3 callbacks of the current ``learn`` call, one copy per lineage (index order)
         self.lineage_callbacks: list[list[BaseCallback]] = [[] for _ in self.lineages]
         self._run_selection_callbacks: list[SelectionCallback] = list(self.selection_callbacks)
@@ -121,42 +121,6 @@ class ActiveSelectionManager:
         self.inflight: dict[str, Any] | None = None
         #: an iteration was interrupted in this process: the in-memory lineage is half-trained
         self.interrupted = False
-
-    @staticmethod
-    def _split_callbacks(callbacks: Any) -> tuple[list[SelectionCallback], list[BaseCallback]]:
-        """One callback, a list or a ``CallbackList`` -> (run-level, SB3) callbacks; refuse anything else."""
-        items = flatten_callbacks(callbacks)
-        others = [c for c in items if not isinstance(c, (SelectionCallback, BaseCallback))]
-        if others:
-            raise CallbackError(
-                f"callbacks must be SelectionCallback or SB3 BaseCallback instances, got {type(others[0]).__name__}."
-            )
-        sb3 = [c for c in items if isinstance(c, BaseCallback)]
-        check_user_callbacks(sb3)
-        return [c for c in items if isinstance(c, SelectionCallback)], sb3
-
-    def _call_callbacks(
-        self, callback: Any
-    ) -> tuple[list[SelectionCallback], list[BaseCallback], dict[int, list[BaseCallback]]]:
-        """``learn``'s ``callback`` -> (run-level, every lineage's, ``{lineage index: its own}``), all checked."""
-        if not isinstance(callback, Mapping):
-            return (*self._split_callbacks(callback), {})
-        unknown = [name for name in callback if name not in self.names]
-        if unknown:
-            raise CallbackError(
-                f"callback= maps lineage names this run does not have: {unknown}. Its lineages: {self.names}. "
-                "Fix: key the mapping by lineage name (the keys of the models mapping, or ActiveO2O.models)."
-            )
-        own: dict[int, list[BaseCallback]] = {}
-        for name, value in callback.items():
-            selection, sb3 = self._split_callbacks(value)
-            if selection:
-                raise CallbackError(
-                    f"callback=: {type(selection[0]).__name__} under lineage '{name}' is a SelectionCallback, which "
-                    "sees the whole run. Fix: pass it outside the mapping (callback=[..., selection_callback])."
-                )
-            own[self.names.index(name)] = sb3
-        return [], [], own
 
     # ----------------------------------------------------------------------------------- properties
     @property
@@ -218,7 +182,7 @@ class ActiveSelectionManager:
         :param callback: more callbacks for this call only (one, a list or a ``CallbackList``), as ``callbacks``;
             or a mapping ``{lineage name: callback(s)}`` of SB3 callbacks for those lineages only
         """
-        extra_selection, extra_sb3, own = self._call_callbacks(callback)  # refused before anything is spent
+        extra_selection, extra_sb3, own = callbacks_of_call(callback, self.names)  # refused before anything is spent
         if self.interrupted:
             raise RunDirError(
                 f"an iteration of this run was interrupted in this process, so its in-memory lineage is half "
