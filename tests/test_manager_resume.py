@@ -364,3 +364,18 @@ def test_a_run_dir_written_before_the_run_dir_split_resumes_to_the_uninterrupted
     files = [sorted(str(p.relative_to(d)) for p in d.rglob("*") if p.is_file() and p.name != ".lock")
              for d in (old, fresh.run_dir)]
     assert files[0] == files[1]
+
+
+def test_a_history_record_serialises_to_the_dict_every_run_dir_holds():
+    """``HistoryRecord.to_dict`` is exactly the record the old code wrote (same keys, same order, same values), so
+    state.json and history.json are unchanged; a record with a key more or less is not a ``HistoryRecord``."""
+    from sb3_active.online.history import HistoryRecord
+
+    fixture = __import__("pathlib").Path(__file__).parent / "fixtures" / "run_dir_v1"
+    old = json.loads((fixture / "history.json").read_text())
+    assert old == json.loads((fixture / "state.json").read_text())["history"]
+    for record in old:
+        again = HistoryRecord(**record).to_dict()
+        assert again == record and list(again) == list(record)
+    with pytest.raises(TypeError):
+        HistoryRecord(**{k: v for k, v in old[0].items() if k != "timing"})

@@ -31,6 +31,7 @@ from sb3_active.callbacks.user import callbacks_of_call, copy_for_lineage, split
 from sb3_active.errors import DiskFullError, RunDirError, SB3ActiveError
 from sb3_active.offline import set_offline_data
 from sb3_active.online.evaluation import pseudo_value_record
+from sb3_active.online.history import HISTORY_NUMBERS, HistoryRecord
 from sb3_active.online.journal import Journal, interrupted_iteration, lost_transitions
 from sb3_active.online.lineage import Lineage
 from sb3_active.online.rundir import RUN_FORMAT, RUN_VERSION, SB3_ZIP, RunDir
@@ -48,8 +49,6 @@ from sb3_active.storage import (
 
 __all__ = ["ActiveSelectionManager", "RunDirError"]
 
-#: the numeric keys of every history record (what resume, the TensorBoard catch-up and the report read)
-HISTORY_NUMBERS = ("lineage", "iteration", "value", "train_transitions", "eval_transitions", "transitions_spent")
 
 
 class ActiveSelectionManager:
@@ -60,7 +59,7 @@ class ActiveSelectionManager:
     :param lineages: the K lineages, index order = the rule's lineage indices
     :param rule: the selection rule
     :param train_steps: fine-tuning transitions per iteration
-    :param run_dir: where the run is persisted (see the module docstring)
+    :param run_dir: where the run is persisted (its layout: ``sb3_active.online.rundir``)
     :param config: the run's identity (``config.json``), see ``ActiveO2O``
     :param seed: seed of the selection state's RNG
     :param pseudo_value: ``v_R``; ``None``: measured on lineage 0's eval env with a uniformly random policy
@@ -291,39 +290,39 @@ class ActiveSelectionManager:
         best = state.best
         assert best is not None
         means, scales = info.get("forecast_mean"), info.get("forecast_scale")
-        record = {
-            "step": len(self.history),
-            "lineage": i,
-            "name": lineage.name,
-            "iteration": iteration,
-            "fine_tuned": fine_tunes,
-            "value": float(evaluation.value),
-            "train_transitions": int(train),
-            "stopped_early": bool(fine_tunes and lineage.stopped_early),
-            "eval_transitions": int(evaluation.transitions),
-            "transitions_spent": int(ledger.spent),
-            "forecast": None if not means else means[i],
-            "scale": None if not scales else scales[i],
-            "chosen_by": info.get("chosen_by"),
-            "horizon": info.get("horizon"),
-            "v_star": info.get("v_star"),
-            "forecast_mean": means,
-            "forecast_scale": scales,
-            "eval_episodes": len(evaluation.returns),
-            "eval_partial": evaluation.partial,
-            "best_value": float(best[0]),
-            "best_lineage": int(best[1]),
-            "best_iteration": int(best[2]),
-        }
         assert ledger.spent - spent_before == train + evaluation.transitions
-        record["timing"] = {
-            "select_s": t_select,
-            "train_s": t1 - t0 - journal_time,
-            "eval_s": t2 - t1,
-            "journal_s": journal_time,
-            "persist_s": 0.0,
-            "log_s": 0.0,
-        }
+        record = HistoryRecord(
+            step=len(self.history),
+            lineage=i,
+            name=lineage.name,
+            iteration=iteration,
+            fine_tuned=fine_tunes,
+            value=float(evaluation.value),
+            train_transitions=int(train),
+            stopped_early=bool(fine_tunes and lineage.stopped_early),
+            eval_transitions=int(evaluation.transitions),
+            transitions_spent=int(ledger.spent),
+            forecast=None if not means else means[i],
+            scale=None if not scales else scales[i],
+            chosen_by=info.get("chosen_by"),
+            horizon=info.get("horizon"),
+            v_star=info.get("v_star"),
+            forecast_mean=means,
+            forecast_scale=scales,
+            eval_episodes=len(evaluation.returns),
+            eval_partial=evaluation.partial,
+            best_value=float(best[0]),
+            best_lineage=int(best[1]),
+            best_iteration=int(best[2]),
+            timing={
+                "select_s": t_select,
+                "train_s": t1 - t0 - journal_time,
+                "eval_s": t2 - t1,
+                "journal_s": journal_time,
+                "persist_s": 0.0,
+                "log_s": 0.0,
+            },
+        ).to_dict()
         self._pending = {"lineage": i, "iteration": iteration, "fine_tunes": fine_tunes, "record": record}
         self._persist()
 
