@@ -561,3 +561,23 @@ def test_a_models_own_tensorboard_log_gets_one_run_per_lineage(tmp_path):
         assert lineage.model.num_timesteps == 3 * TRAIN
         assert [e.step for e in acc.Scalars("train/actor_loss")] == [TRAIN, 2 * TRAIN, 3 * TRAIN]
     run.close()
+
+
+def test_the_run_callbacks_see_has_one_name_for_evaluate_pretrained():
+    """The manager says whether the run evaluates every π⁰ first by one name, ``SelectionRun``'s
+    ``evaluates_pretrained`` (what a ``SelectionCallback`` reads): the option keeps its own name
+    (``evaluate_pretrained=True``, the ``config.json`` key), and no second property reads as that command."""
+    import inspect
+
+    from sb3_active.callbacks.selection import SelectionRun
+    from sb3_active.online.manager import ActiveSelectionManager
+
+    members = [name for name, _ in inspect.getmembers(SelectionRun) if not name.startswith("_")]
+    assert "evaluates_pretrained" in members
+    assert isinstance(inspect.getattr_static(ActiveSelectionManager, "evaluates_pretrained"), property)
+    assert not hasattr(ActiveSelectionManager, "evaluate_pretrained")
+    manager = ActiveSelectionManager.__new__(ActiveSelectionManager)
+    manager.config = {"evaluate_pretrained": True}
+    assert manager.evaluates_pretrained is True
+    manager.config = {}  # runs made without the option: the key is absent
+    assert manager.evaluates_pretrained is False

@@ -127,19 +127,15 @@ class ActiveSelectionManager:
         return [lineage.name for lineage in self.lineages]
 
     @property
-    def evaluate_pretrained(self) -> bool:
-        """Whether the run evaluates every π⁰ first, charged (``ActiveO2O(evaluate_pretrained=True)``)."""
-        return bool(self.config.get("evaluate_pretrained", False))
-
-    @property
     def evaluates_pretrained(self) -> bool:
-        """Whether the run evaluates every π⁰ first (``evaluate_pretrained``): their values come as iteration-0
-        records. (``best`` evaluates π⁰ as its own iterations; ``random`` evaluates nothing.)"""
-        return self.evaluate_pretrained
+        """Whether the run evaluates every π⁰ first, charged: the option ``evaluate_pretrained=True`` as
+        ``config.json`` records it. Their values come as iteration-0 records. (``best`` evaluates π⁰ as its own
+        iterations; ``random`` evaluates nothing.)"""
+        return bool(self.config.get("evaluate_pretrained", False))
 
     def _pending_pretrained(self) -> list[int]:
         """Lineages whose π⁰ the run still has to evaluate (none unless ``evaluate_pretrained``)."""
-        if not self.evaluate_pretrained or self.state is None:
+        if not self.evaluates_pretrained or self.state is None:
             return []
         return [i for i, v in enumerate(self.state.pretrained_values) if v is None]
 
@@ -164,7 +160,7 @@ class ActiveSelectionManager:
         """
         n_iterations = check_budget(
             self.rule, len(self.lineages), budget, self.train_steps, self.eval_cost,
-            evaluate_pretrained=self.evaluate_pretrained,
+            evaluate_pretrained=self.evaluates_pretrained,
         )
         if self.ledger is not None and budget != self.ledger.budget:
             raise RunDirError(
