@@ -16,6 +16,11 @@ usually pretrained offline; each becomes one lineage, fine-tuned in place, in it
 copy with its own replay buffer and RNG streams (``sb3_active.online.lineage``). Every transition,
 training or evaluation, is charged to one budget; the loop, persistence and resume are
 ``sb3_active.online.manager.ActiveSelectionManager``'s.
+
+Why this file is over 500 lines: its one concept is the SB3-style facade — the constructor (a new run, or
+the same run resumed from its run dir), ``load``, ``learn`` and the results — and about a third of it is the
+documentation of its 25 parameters; the checks, env storage, fingerprints and run-dir files it uses live in
+``checks``, ``envs``, ``envstore``, ``fingerprints`` and ``rundir``.
 """
 
 from __future__ import annotations

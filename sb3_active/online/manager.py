@@ -11,7 +11,13 @@ the same lineages. Around it the manager keeps one :class:`~sb3_active.callbacks
 (every transition charged once: training, evaluation, lost to an interruption), saves the best
 policy the moment it is found, and persists the run after every iteration in its run directory
 (``sb3_active.online.rundir``: its files, the commit, the readers resume uses; the crash journal:
-``sb3_active.online.journal``).
+``sb3_active.online.journal``; the record of an iteration: ``sb3_active.online.history``).
+
+Why this file is over 500 lines: its one concept is the run's life — plan, the loop, one iteration's
+writes in the order that makes a kill at any instant resumable (journal opened, transitions spent,
+lineage files, best snapshot, commit, journal closed; a disk-full write kept pending), start and resume —
+and that order is only checkable when it is read in one place. Everything it writes or reads through is
+delegated to the modules above.
 """
 
 from __future__ import annotations
