@@ -9,39 +9,20 @@ The loop is the selection core's own (``sb3_active.selection.rules``)::
 so a live run makes exactly the choices ``sb3_active.selection.bank.replay`` makes on a curve bank of
 the same lineages. Around it the manager keeps one :class:`~sb3_active.callbacks.BudgetLedger`
 (every transition charged once: training, evaluation, lost to an interruption), saves the best
-policy the moment it is found, and persists the run after every iteration.
+policy the moment it is found, and persists the run after every iteration in its run directory
+(``sb3_active.online.rundir``: its files, the commit, the readers resume uses; the crash journal:
+``sb3_active.online.journal``; the record of an iteration: ``sb3_active.online.history``).
 
-Run directory (every file written atomically: temp file, fsync, ``os.replace``)::
-
-    .lock                       the exclusive flock of the process using the run dir (``sb3_active.locking``)
-    config.json                 what the run is: lineage names, classes, policy fingerprints, rule,
-                                step counts, evaluation protocol, seed, env id, budget, offline-data fingerprints
-    envs.json                   the envs declared as JSON (EnvSpec + reset seed), so ``ActiveO2O.load(run_dir)``
-                                needs no env and unpickles nothing
-    env_factories.pkl           only for factories JSON cannot declare: opened by ``load(trust_pickles=True)`` only
-    pseudo_value.json           v_R as measured once (outside the budget; see ``sb3_active.online.evaluation``)
-    state.json                  the commit point: selection state, ledger, history, best, per-lineage manifests
-                                (file names only, checked on resume: see ``manifest_files``), and the plan of
-                                the iteration in progress (so a lost ``inflight.json`` still charges it)
-    history.json                the history alone (a copy of state.json's, for readers)
-    inflight.json               the iteration in progress (lineage, transitions spent so far); absent between iterations
-    lineages/<lineage>/         model_it<t>.zip (weights, optimizers, counters), rng_it<t>.json (RNG streams),
-                                buffer_it<k>.npz for k = 0..t (rows of its online replay buffer each iteration added)
-    best/<lineage>_it<t>.zip    the best policy so far
-    policies/<lineage>/it<t>.zip  every policy, with keep_policies=True
-
-A lineage's new files are written before ``state.json`` names them; a run killed at any instant
-resumes from the last ``state.json``: finished iterations are never repeated, and the interrupted
-one's transitions — read from ``inflight.json``, rounded up to the next journal mark — are charged
-to the ledger as ``lost`` (or, with ``charge_lost=False``, only reported, which reproduces the
-uninterrupted run exactly).
+Why this file is over 500 lines: its one concept is the run's life — plan, the loop, one iteration's
+writes in the order that makes a kill at any instant resumable (journal opened, transitions spent,
+lineage files, best snapshot, commit, journal closed; a disk-full write kept pending), start and resume —
+and that order is only checkable when it is read in one place. Everything it writes or reads through is
+delegated to the modules above.
 """
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -52,91 +33,28 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_active.callbacks.budget import BudgetLedger
 from sb3_active.callbacks.selection import SelectionCallback
-from sb3_active.callbacks.user import check_user_callbacks, copy_for_lineage, flatten_callbacks
-from sb3_active.errors import CallbackError, DiskFullError, RunDirError, SB3ActiveError
+from sb3_active.callbacks.user import callbacks_of_call, copy_for_lineage, split_callbacks
+from sb3_active.errors import DiskFullError, RunDirError, SB3ActiveError
 from sb3_active.offline import set_offline_data
-from sb3_active.online.checks import EnvFactory, import_class
-from sb3_active.online.evaluation import EvaluationProtocol, pseudo_value_record
-from sb3_active.online.lineage import Lineage, safe_dirname
+from sb3_active.online.evaluation import pseudo_value_record
+from sb3_active.online.history import HISTORY_NUMBERS, HistoryRecord
+from sb3_active.online.journal import Journal, interrupted_iteration, lost_transitions
+from sb3_active.online.lineage import Lineage
+from sb3_active.online.rundir import RUN_FORMAT, RUN_VERSION, SB3_ZIP, RunDir
 from sb3_active.selection.budget import check_budget, iterations_in_budget
 from sb3_active.selection.rules import SelectionRule
 from sb3_active.selection.state import SelectionState
 from sb3_active.storage import (
-    atomic_write,
-    atomic_write_bytes,
     atomic_write_json,
     check_zip_file,
     disk_full,
     json_schema_problem,
     read_json_file,
-    temp_path,
     to_jsonable,
 )
 
-__all__ = [
-    "RUN_FORMAT",
-    "RUN_VERSION",
-    "ActiveSelectionManager",
-    "RunDirError",
-    "manifest_files",
-    "read_state",
-    "restore_lineages",
-    "run_progress",
-]
+__all__ = ["ActiveSelectionManager", "RunDirError"]
 
-RUN_FORMAT = "sb3-active/run"
-RUN_VERSION = 1
-_JOURNAL_WIDTH = 1024  # bytes of an inflight.json record
-#: the numeric keys of every history record (what resume, the TensorBoard catch-up and the report read)
-HISTORY_NUMBERS = ("lineage", "iteration", "value", "train_transitions", "eval_transitions", "transitions_spent")
-#: members every SB3 model zip holds
-SB3_ZIP = ("data", "policy.pth")
-
-#: config keys that must match for a run dir to be resumed
-IDENTITY_KEYS = (
-    "names",
-    "classes",
-    "fingerprints",
-    "rule",
-    "train_steps",
-    "eval_steps",
-    "eval_episodes",
-    "deterministic",
-    "seed",
-    "pseudo_value",
-    "pseudo_value_episodes",
-    "fixed_reset_seed",
-    "env_id",
-    "env_spec",
-    "eval_env_spec",
-    "evaluate_pretrained",
-)
-
-
-def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
-    """Human-readable list of the identity keys on which two run configs differ."""
-    diffs = []
-    for key in IDENTITY_KEYS:
-        if saved.get(key) != current.get(key):
-            a, b = json.dumps(saved.get(key)), json.dumps(current.get(key))
-            if key == "fingerprints":
-                a, b = "<weights of the run's pretrained models>", "<weights of the models given now>"
-            diffs.append(f"{key}: run dir has {a[:200]}, given {b[:200]}")
-    return diffs
-
-
-def _link_or_copy(src: Path, dst: Path) -> None:
-    """Place ``src``'s content at ``dst`` atomically (hard link if possible, else copy)."""
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path(dst)
-    tmp.unlink(missing_ok=True)
-    try:
-        os.link(src, tmp)  # the same inode: its content was already written and fsynced
-    except OSError:
-        with open(src, "rb") as f:
-            atomic_write(dst, lambda out: shutil.copyfileobj(f, out))
-        return
-    os.replace(tmp, dst)
 
 
 class ActiveSelectionManager:
@@ -147,7 +65,7 @@ class ActiveSelectionManager:
     :param lineages: the K lineages, index order = the rule's lineage indices
     :param rule: the selection rule
     :param train_steps: fine-tuning transitions per iteration
-    :param run_dir: where the run is persisted (see the module docstring)
+    :param run_dir: where the run is persisted (its layout: ``sb3_active.online.rundir``)
     :param config: the run's identity (``config.json``), see ``ActiveO2O``
     :param seed: seed of the selection state's RNG
     :param pseudo_value: ``v_R``; ``None``: measured on lineage 0's eval env with a uniformly random policy
@@ -178,13 +96,15 @@ class ActiveSelectionManager:
         self.rule = rule
         self.train_steps = int(train_steps)
         self.run_dir = Path(run_dir)
+        #: the run directory's files (``sb3_active.online.rundir``)
+        self.files = RunDir(self.run_dir)
         self.config = dict(config)
         self.seed = int(seed)
         self.pseudo_value = pseudo_value
         self.pseudo_value_episodes = int(pseudo_value_episodes)
         self.keep_policies = keep_policies
         self.journal_every = max(1, int(journal_every))
-        self.selection_callbacks, self.sb3_callbacks = self._split_callbacks(callbacks)
+        self.selection_callbacks, self.sb3_callbacks = split_callbacks(callbacks)
         #: the SB3 callbacks of the current ``learn`` call, one copy per lineage (index order)
         self.lineage_callbacks: list[list[BaseCallback]] = [[] for _ in self.lineages]
         self._run_selection_callbacks: list[SelectionCallback] = list(self.selection_callbacks)
@@ -197,53 +117,15 @@ class ActiveSelectionManager:
         self.interruptions: list[dict[str, Any]] = []
         self.commits = 0
         self.complete = False
-        self._journal: dict[str, Any] | None = None
-        self._journal_fd: int | None = None
+        self._journal: Journal | None = None
         #: a finished iteration whose files found no space, kept in memory until :meth:`_persist` saves it
         self._pending: dict[str, Any] | None = None
         #: an iteration is spending transitions (its journal is open and not yet committed)
         self._spending = False
         #: the iteration in progress as state.json records it (a copy of inflight.json's plan, without the count)
         self.inflight: dict[str, Any] | None = None
-        self._journal_time = 0.0
         #: an iteration was interrupted in this process: the in-memory lineage is half-trained
         self.interrupted = False
-
-    @staticmethod
-    def _split_callbacks(callbacks: Any) -> tuple[list[SelectionCallback], list[BaseCallback]]:
-        """One callback, a list or a ``CallbackList`` -> (run-level, SB3) callbacks; refuse anything else."""
-        items = flatten_callbacks(callbacks)
-        others = [c for c in items if not isinstance(c, (SelectionCallback, BaseCallback))]
-        if others:
-            raise CallbackError(
-                f"callbacks must be SelectionCallback or SB3 BaseCallback instances, got {type(others[0]).__name__}."
-            )
-        sb3 = [c for c in items if isinstance(c, BaseCallback)]
-        check_user_callbacks(sb3)
-        return [c for c in items if isinstance(c, SelectionCallback)], sb3
-
-    def _call_callbacks(
-        self, callback: Any
-    ) -> tuple[list[SelectionCallback], list[BaseCallback], dict[int, list[BaseCallback]]]:
-        """``learn``'s ``callback`` -> (run-level, every lineage's, ``{lineage index: its own}``), all checked."""
-        if not isinstance(callback, Mapping):
-            return (*self._split_callbacks(callback), {})
-        unknown = [name for name in callback if name not in self.names]
-        if unknown:
-            raise CallbackError(
-                f"callback= maps lineage names this run does not have: {unknown}. Its lineages: {self.names}. "
-                "Fix: key the mapping by lineage name (the keys of the models mapping, or ActiveO2O.models)."
-            )
-        own: dict[int, list[BaseCallback]] = {}
-        for name, value in callback.items():
-            selection, sb3 = self._split_callbacks(value)
-            if selection:
-                raise CallbackError(
-                    f"callback=: {type(selection[0]).__name__} under lineage '{name}' is a SelectionCallback, which "
-                    "sees the whole run. Fix: pass it outside the mapping (callback=[..., selection_callback])."
-                )
-            own[self.names.index(name)] = sb3
-        return [], [], own
 
     # ----------------------------------------------------------------------------------- properties
     @property
@@ -251,19 +133,15 @@ class ActiveSelectionManager:
         return [lineage.name for lineage in self.lineages]
 
     @property
-    def evaluate_pretrained(self) -> bool:
-        """Whether the run evaluates every π⁰ first, charged (``ActiveO2O(evaluate_pretrained=True)``)."""
-        return bool(self.config.get("evaluate_pretrained", False))
-
-    @property
     def evaluates_pretrained(self) -> bool:
-        """Whether the run evaluates every π⁰ first (``evaluate_pretrained``): their values come as iteration-0
-        records. (``best`` evaluates π⁰ as its own iterations; ``random`` evaluates nothing.)"""
-        return self.evaluate_pretrained
+        """Whether the run evaluates every π⁰ first, charged: the option ``evaluate_pretrained=True`` as
+        ``config.json`` records it. Their values come as iteration-0 records. (``best`` evaluates π⁰ as its own
+        iterations; ``random`` evaluates nothing.)"""
+        return bool(self.config.get("evaluate_pretrained", False))
 
     def _pending_pretrained(self) -> list[int]:
         """Lineages whose π⁰ the run still has to evaluate (none unless ``evaluate_pretrained``)."""
-        if not self.evaluate_pretrained or self.state is None:
+        if not self.evaluates_pretrained or self.state is None:
             return []
         return [i for i, v in enumerate(self.state.pretrained_values) if v is None]
 
@@ -288,7 +166,7 @@ class ActiveSelectionManager:
         """
         n_iterations = check_budget(
             self.rule, len(self.lineages), budget, self.train_steps, self.eval_cost,
-            evaluate_pretrained=self.evaluate_pretrained,
+            evaluate_pretrained=self.evaluates_pretrained,
         )
         if self.ledger is not None and budget != self.ledger.budget:
             raise RunDirError(
@@ -305,7 +183,7 @@ class ActiveSelectionManager:
         :param callback: more callbacks for this call only (one, a list or a ``CallbackList``), as ``callbacks``;
             or a mapping ``{lineage name: callback(s)}`` of SB3 callbacks for those lineages only
         """
-        extra_selection, extra_sb3, own = self._call_callbacks(callback)  # refused before anything is spent
+        extra_selection, extra_sb3, own = callbacks_of_call(callback, self.names)  # refused before anything is spent
         if self.interrupted:
             raise RunDirError(
                 f"an iteration of this run was interrupted in this process, so its in-memory lineage is half "
@@ -379,9 +257,9 @@ class ActiveSelectionManager:
                 except OSError:
                     pass
             if disk_full(exc) and not isinstance(exc, SB3ActiveError):  # e.g. a logger writing its events
-                spent = "?" if journal is None else journal["spent"]
+                spent = "?" if journal is None else journal.record["spent"]
                 raise DiskFullError(
-                    f"no space left on a device while iteration {journal and journal['iteration']} of lineage "
+                    f"no space left on a device while iteration {journal and journal.record['iteration']} of lineage "
                     f"'{self.names[i]}' ran ({type(exc).__name__}: {str(exc)[:200]}). Fix: free space (the run dir "
                     f"'{self.run_dir}', its TensorBoard folder, the callbacks' save paths), then resume it "
                     f"(ActiveO2O.load, or the same command again): the {spent} transitions that iteration took "
@@ -408,44 +286,45 @@ class ActiveSelectionManager:
         t1 = time.perf_counter()
         evaluation = lineage.evaluate(ledger, iteration=iteration)
         t2 = time.perf_counter()
-        journal_time, self._journal_time = self._journal_time, 0.0
+        assert self._journal is not None
+        journal_time = self._journal.write_time
         state.record(i, evaluation.value, fine_tuned=fine_tunes)
         best = state.best
         assert best is not None
         means, scales = info.get("forecast_mean"), info.get("forecast_scale")
-        record = {
-            "step": len(self.history),
-            "lineage": i,
-            "name": lineage.name,
-            "iteration": iteration,
-            "fine_tuned": fine_tunes,
-            "value": float(evaluation.value),
-            "train_transitions": int(train),
-            "stopped_early": bool(fine_tunes and lineage.stopped_early),
-            "eval_transitions": int(evaluation.transitions),
-            "transitions_spent": int(ledger.spent),
-            "forecast": None if not means else means[i],
-            "scale": None if not scales else scales[i],
-            "chosen_by": info.get("chosen_by"),
-            "horizon": info.get("horizon"),
-            "v_star": info.get("v_star"),
-            "forecast_mean": means,
-            "forecast_scale": scales,
-            "eval_episodes": len(evaluation.returns),
-            "eval_partial": evaluation.partial,
-            "best_value": float(best[0]),
-            "best_lineage": int(best[1]),
-            "best_iteration": int(best[2]),
-        }
         assert ledger.spent - spent_before == train + evaluation.transitions
-        record["timing"] = {
-            "select_s": t_select,
-            "train_s": t1 - t0 - journal_time,
-            "eval_s": t2 - t1,
-            "journal_s": journal_time,
-            "persist_s": 0.0,
-            "log_s": 0.0,
-        }
+        record = HistoryRecord(
+            step=len(self.history),
+            lineage=i,
+            name=lineage.name,
+            iteration=iteration,
+            fine_tuned=fine_tunes,
+            value=float(evaluation.value),
+            train_transitions=int(train),
+            stopped_early=bool(fine_tunes and lineage.stopped_early),
+            eval_transitions=int(evaluation.transitions),
+            transitions_spent=int(ledger.spent),
+            forecast=None if not means else means[i],
+            scale=None if not scales else scales[i],
+            chosen_by=info.get("chosen_by"),
+            horizon=info.get("horizon"),
+            v_star=info.get("v_star"),
+            forecast_mean=means,
+            forecast_scale=scales,
+            eval_episodes=len(evaluation.returns),
+            eval_partial=evaluation.partial,
+            best_value=float(best[0]),
+            best_lineage=int(best[1]),
+            best_iteration=int(best[2]),
+            timing={
+                "select_s": t_select,
+                "train_s": t1 - t0 - journal_time,
+                "eval_s": t2 - t1,
+                "journal_s": journal_time,
+                "persist_s": 0.0,
+                "log_s": 0.0,
+            },
+        ).to_dict()
         self._pending = {"lineage": i, "iteration": iteration, "fine_tunes": fine_tunes, "record": record}
         self._persist()
 
@@ -468,10 +347,7 @@ class ActiveSelectionManager:
             if (best[1], best[2]) == (i, iteration):  # found just now: save it before the commit names it
                 self._snapshot_best(i, iteration, float(best[0]))
             if self.keep_policies and fine_tunes:
-                _link_or_copy(
-                    self._model_file(i, iteration),
-                    self.run_dir / "policies" / lineage.dirname / f"it{iteration}.zip",
-                )
+                self.files.keep_policy(lineage.dirname, iteration)
             self.history.append(record)
             inflight, self.inflight = self.inflight, None
             try:
@@ -510,7 +386,7 @@ class ActiveSelectionManager:
         """First ``learn``: write the config, measure v_R, save every lineage's π⁰, commit."""
         config = dict(self.config, budget=int(budget))
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(self.run_dir / "config.json", config)
+        atomic_write_json(self.files.config_file, config)
         self.config = config
         if self.pseudo_value is None:
             self.pseudo_value = self._measured_pseudo_value()
@@ -530,7 +406,7 @@ class ActiveSelectionManager:
     def _measured_pseudo_value(self) -> float:
         """v_R measured on lineage 0's eval env, once per run dir: ``pseudo_value.json`` keeps it (and the
         transitions it took, outside the budget: see ``sb3_active.online.evaluation``) for any restart."""
-        path = self.run_dir / "pseudo_value.json"
+        path = self.files.pseudo_value_file
         wanted = {"episodes": self.pseudo_value_episodes, "seed": self.seed, "eval_env_spec": self.config.get("eval_env_spec")}
         if path.is_file():
             record = read_json_file(path, "the measured v_R", "delete it to measure v_R again.", numbers=("value",))
@@ -542,17 +418,10 @@ class ActiveSelectionManager:
 
     def resume_from_disk(self, charge_lost: bool = True) -> None:
         """Load ``state.json`` (lineages are already rebuilt from its manifests); handle an interrupted iteration."""
-        saved = read_state(self.run_dir)
+        saved = self.files.read_state()
         self._load_state(saved)
-        journal_file = self.run_dir / "inflight.json"
-        marker = self.inflight if isinstance(self.inflight, dict) else None
-        journal: dict[str, Any] | None = None
-        if journal_file.exists():
-            journal = self._read_journal(journal_file, marker)
-        elif marker is not None and marker.get("base_commit") == self.commits:
-            # inflight.json is gone (deleted, lost with a disk) but state.json says an iteration started: its
-            # count is unknown, so the whole planned cost is charged (at most that many were taken)
-            journal = {**marker, "spent": None}
+        journal_file = self.files.inflight_file
+        journal = interrupted_iteration(journal_file, self.inflight, self.commits)
         self.inflight = None
         if journal is not None:
             if journal.get("base_commit") == self.commits:  # not yet accounted for
@@ -563,13 +432,7 @@ class ActiveSelectionManager:
                         f"{journal['lineage']!r} of {len(self.lineages)}: it was edited. Fix: restore it, or delete it "
                         "to charge the whole planned iteration as lost."
                     )
-                if journal["spent"] is None:
-                    lost = int(journal["planned"])
-                elif journal.get("exact"):
-                    lost = int(journal["spent"])
-                else:  # killed: up to journal_every - 1 transitions after the last journal mark, plus the one in flight
-                    lost = min(int(journal["planned"]), int(journal["spent"]) + self.journal_every)
-                lost = min(lost, self.ledger.remaining)
+                lost = min(lost_transitions(journal, self.journal_every), self.ledger.remaining)
                 entry = {
                     "lineage": int(journal["lineage"]),
                     "name": journal["name"],
@@ -590,35 +453,6 @@ class ActiveSelectionManager:
                 self.interruptions.append(entry)
                 self._commit()
             journal_file.unlink(missing_ok=True)
-
-    def _read_journal(self, path: Path, marker: Mapping[str, Any] | None = None) -> dict[str, Any]:
-        """``inflight.json``, or one clear error saying exactly what deleting it does (``marker``: state.json's
-        record of the iteration in progress, which then charges its whole planned cost)."""
-        try:
-            journal = json.loads(path.read_bytes().decode().strip())
-            for key in ("base_commit", "lineage", "name", "iteration", "planned", "spent"):
-                journal[key]
-            for key in ("base_commit", "lineage", "iteration", "planned", "spent"):
-                int(journal[key])
-            return journal
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            problem = (
-                f"'{path}' (the journal of the iteration a crash interrupted) cannot be read ({type(exc).__name__}: "
-                f"{str(exc)[:200]}), so the transitions that iteration took are unknown."
-            )
-        if marker is not None and marker.get("base_commit") == self.commits:
-            fix = (
-                f"delete it to resume: state.json records that iteration {marker.get('iteration')} of lineage "
-                f"'{marker.get('name')}' started, so its whole planned cost ({marker.get('planned')} transitions, "
-                "at most that many were taken) is then charged to the budget as lost. Or restore the file."
-            )
-        else:  # the iteration was committed (or a run dir written before state.json kept the plan)
-            fix = (
-                "delete it to resume; state.json holds no iteration in progress, so nothing more is charged "
-                "(the iteration it journaled was committed, or the run dir predates that record and its "
-                "transitions, at most one iteration's, go uncharged). Or restore the file."
-            )
-        raise RunDirError(f"{problem} Fix: {fix}") from None
 
     def _state_dict(self) -> dict[str, Any]:
         assert self.state is not None and self.ledger is not None
@@ -691,52 +525,29 @@ class ActiveSelectionManager:
 
     # ---------------------------------------------------------------------------------- persistence
     def _lineage_dir(self, i: int) -> Path:
-        return self.run_dir / "lineages" / self.lineages[i].dirname
+        return self.files.lineage_dir(self.lineages[i].dirname)
 
     def _model_file(self, i: int, iteration: int) -> Path:
-        return self._lineage_dir(i) / f"model_it{iteration}.zip"
+        return self.files.model_file(self.lineages[i].dirname, iteration)
 
     def _commit(self) -> None:
         """Make everything written so far the run's state (``state.json``), then drop stale files."""
         self.commits += 1
         try:
-            atomic_write_json(self.run_dir / "state.json", self._state_dict())
+            self.files.write_state(self._state_dict())
         except BaseException:
             self.commits -= 1  # not committed: the journal still names this commit as its base
             raise
-        atomic_write_json(self.run_dir / "history.json", self.history)
-        self._drop_stale_files()
-
-    def _drop_stale_files(self) -> None:
+        self.files.write_history(self.history)
         keep_best = None if self.best_record is None else self.best_record["file"]
-        best_dir = self.run_dir / "best"
-        if best_dir.exists():
-            for path in best_dir.iterdir():
-                if path.name != keep_best and not path.name.startswith("."):
-                    path.unlink()
-        for i, manifest in enumerate(self.manifests):
-            if manifest is None:
-                continue
-            folder = self._lineage_dir(i)
-            t = int(manifest["iteration"])
-            for path in folder.glob("*_it*.*"):
-                stem, _, rest = path.name.partition("_it")
-                k = int(rest.split(".")[0]) if rest.split(".")[0].isdigit() else -1
-                stale = (
-                    (stem == "model" and k not in (0, t))  # π⁰ stays: it is what 'random' returns
-                    or (stem == "rng" and k != t)
-                    or (stem == "buffer" and k > t)  # rows of an iteration that was never committed
-                )
-                if stale:
-                    path.unlink()
+        self.files.drop_stale_files(keep_best, self.manifests, [lineage.dirname for lineage in self.lineages])
 
     def _best_name(self, i: int, iteration: int) -> str:
         """The file name (in ``best/``) of π^iteration of lineage ``i`` as the best policy."""
-        return f"{self.lineages[i].dirname}_it{iteration}.zip"
+        return self.files.best_name(self.lineages[i].dirname, iteration)
 
     def _snapshot_best(self, i: int, iteration: int, value: float) -> None:
-        name = self._best_name(i, iteration)
-        _link_or_copy(self._model_file(i, iteration), self.run_dir / "best" / name)
+        name = self.files.snapshot_best(self.lineages[i].dirname, iteration)
         self.best_record = {
             "value": value,
             "lineage": i,
@@ -749,65 +560,29 @@ class ActiveSelectionManager:
         }
 
     def _journal_open(self, i: int, iteration: int, planned: int) -> None:
-        """Create ``inflight.json`` (atomically) and keep it open for cheap in-place progress updates."""
+        """Open the iteration's journal (``sb3_active.online.journal``) and count the ledger's charges into it."""
         assert self.ledger is not None
-        self._journal = {
-            "base_commit": self.commits,
-            "lineage": i,
-            "name": self.lineages[i].name,
-            "iteration": iteration,
-            "planned": planned,
-            "spent": 0,
-            "journal_every": self.journal_every,
-        }
-        path = atomic_write_bytes(self.run_dir / "inflight.json", self._journal_record())
-        self._journal_fd = os.open(path, os.O_WRONLY)
+        self._journal = Journal.open(
+            self.files.inflight_file, self.commits, i, self.lineages[i].name, iteration, planned,
+            self.journal_every,
+        )
         # state.json records the plan too (not a commit), before anything is spent: if inflight.json is lost
         # or deleted, resume still knows an iteration started and charges its whole planned cost
-        self.inflight = {k: self._journal[k] for k in ("base_commit", "lineage", "name", "iteration", "planned")}
-        atomic_write_json(self.run_dir / "state.json", self._state_dict())
-        self.ledger.listeners.append(self._journal_listener)
-
-    def _journal_record(self) -> bytes:
-        # fixed width, so every update overwrites the whole record with one small pwrite: a process
-        # killed at any instant leaves either the old or the new record (the page cache keeps it)
-        record = json.dumps(self._journal).encode()
-        assert len(record) < _JOURNAL_WIDTH, record
-        return record.ljust(_JOURNAL_WIDTH)
-
-    def _journal_listener(self, lineage: int, kind: str, n: int) -> None:
-        journal = self._journal
-        if journal is None:
-            return
-        before = journal["spent"]
-        journal["spent"] = before + n
-        if journal["spent"] // self.journal_every != before // self.journal_every:
-            t0 = time.perf_counter()
-            os.pwrite(self._journal_fd, self._journal_record(), 0)
-            self._journal_time += time.perf_counter() - t0
+        self.inflight = self._journal.plan()
+        self.files.write_state(self._state_dict())
+        self.ledger.listeners.append(self._journal.listener)
 
     def _journal_mark_exact(self) -> None:
         """Write the journal's exact count in place (no new space needed), for a resume after this process."""
-        if self._journal_fd is None or self._journal is None:
-            return
-        self._journal["exact"] = True
-        try:
-            os.pwrite(self._journal_fd, self._journal_record(), 0)
-        except OSError:
-            pass
+        if self._journal is not None:
+            self._journal.mark_exact()
 
     def _journal_close(self, keep_file: bool = False) -> None:
         assert self.ledger is not None
-        if self._journal_listener in self.ledger.listeners:
-            self.ledger.listeners.remove(self._journal_listener)
-        if self._journal_fd is not None:
-            if keep_file and self._journal is not None:
-                self._journal["exact"] = True  # interrupted in-process: the count is exact
-                os.pwrite(self._journal_fd, self._journal_record(), 0)
-            os.close(self._journal_fd)
-            self._journal_fd = None
-        self._journal = None
-        path = self.run_dir / "inflight.json"
+        journal, self._journal = self._journal, None
+        if journal is not None:
+            journal.close(self.ledger, keep_file)
+        path = self.files.inflight_file
         if not keep_file and path.exists():
             path.unlink()
 
@@ -841,11 +616,11 @@ class ActiveSelectionManager:
             lineage,
             iteration,
         ):
-            return self.run_dir / "best" / self.best_record["file"]
+            return self.files.best_dir / self.best_record["file"]
         manifest = self.manifests[lineage]
         if iteration == 0 or (manifest is not None and int(manifest["iteration"]) == iteration):
             return self._model_file(lineage, iteration)
-        kept = self.run_dir / "policies" / self.lineages[lineage].dirname / f"it{iteration}.zip"
+        kept = self.files.kept_policy_file(self.lineages[lineage].dirname, iteration)
         if kept.is_file():
             return kept
         raise RunDirError(
@@ -878,180 +653,3 @@ class ActiveSelectionManager:
     def close(self) -> None:
         for lineage in self.lineages:
             lineage.close()
-
-
-_STATE_FIX = "restore state.json from a backup, or start a new run_dir."
-
-
-def manifest_files(index: int, manifest: Any, name: str | None = None) -> dict[str, str]:
-    """The lineage folder and file names a committed manifest may name: exactly those a run writes.
-
-    ``state.json`` is plain JSON, yet it names the files resume loads, and two of them are unpickled (the
-    model zip's ``cloudpickle`` entries, a ``pickle``-mode replay buffer). So no name is taken from it as
-    given: the folder must be the lineage's own (``lineages/<safe name>``), and each file the one
-    :meth:`Lineage.save` writes for the manifest's iteration in that folder (no other name, no ``..``, no
-    absolute path). The buffer's mode is cross-checked against the model's buffer in ``Lineage.restore``.
-
-    :param name: the lineage's name in ``config.json`` (the manifest must carry the same)
-    :raises RunDirError: a manifest naming anything else (an edited ``state.json``)
-    """
-    where = f"'state.json' (the run's commit point): the manifest of lineage {index}"
-    if not isinstance(manifest, dict):
-        raise RunDirError(f"{where} is not an object ({str(manifest)[:80]!r}). Fix: {_STATE_FIX}")
-    for key in ("name", "dirname", "iteration", "model", "rng", "buffer", "buffer_mode", "num_timesteps"):
-        if key not in manifest:
-            raise RunDirError(f"{where} has no key {key!r}. Fix: {_STATE_FIX}")
-    t = manifest["iteration"]
-    if isinstance(t, bool) or not isinstance(t, int) or t < 0:
-        raise RunDirError(f"{where} has iteration {str(t)[:40]!r}, not an integer >= 0. Fix: {_STATE_FIX}")
-    if not isinstance(manifest["name"], str) or (name is not None and manifest["name"] != name):
-        raise RunDirError(
-            f"{where} names lineage {str(manifest['name'])[:60]!r}, but config.json names it {name!r}. "
-            f"Fix: {_STATE_FIX}"
-        )
-    mode = manifest["buffer_mode"]
-    if mode not in ("rows", "pickle"):
-        raise RunDirError(
-            f"{where} has buffer_mode {str(mode)[:40]!r} (a run writes 'rows' or 'pickle'). Fix: {_STATE_FIX}"
-        )
-    expected = {
-        "dirname": safe_dirname(index, manifest["name"]),
-        "model": f"model_it{t}.zip",
-        "rng": f"rng_it{t}.json",
-        "buffer": f"buffer_it{t}.{'npz' if mode == 'rows' else 'pkl'}",
-    }
-    for key, value in expected.items():
-        if manifest[key] != value:
-            raise RunDirError(
-                f"{where} names {str(manifest[key])[:120]!r} as its {key}; a run writes {value!r} there (inside "
-                f"lineages/{expected['dirname']}/), and resume opens no other file, since loading one may unpickle "
-                f"its content. Fix: {_STATE_FIX}"
-            )
-    return expected
-
-
-def restore_lineages(
-    run_dir: Path,
-    manifests: Sequence[Mapping[str, Any]],
-    classes: Sequence[str],
-    env_factory: EnvFactory,
-    eval_env_factory: EnvFactory,
-    protocol: EvaluationProtocol,
-    seed: int,
-    offline_data: Sequence[Any],
-    log_interval: int = 4,
-    names: Sequence[str] | None = None,
-) -> list[Lineage]:
-    """Rebuild every lineage from the manifests of a committed ``state.json`` (their file names checked by
-    :func:`manifest_files` first: nothing a manifest names outside the lineage's own files is opened).
-
-    :param names: the lineage names of ``config.json`` (checked against the manifests)
-    """
-    if not isinstance(manifests, list) or len(manifests) != len(classes):
-        raise RunDirError(
-            f"'{run_dir / 'state.json'}' (the run's commit point) holds "
-            f"{len(manifests) if isinstance(manifests, list) else 'no list of'} lineage manifests for the "
-            f"{len(classes)} lineages of config.json. Fix: {_STATE_FIX}"
-        )
-    for i, manifest in enumerate(manifests):
-        manifest_files(i, manifest, None if names is None else names[i])
-    lineages = []
-    for i, (manifest, cls_path) in enumerate(zip(manifests, classes)):
-        folder = run_dir / "lineages" / manifest["dirname"]
-        check_lineage_files(folder, manifest)
-        try:
-            lineage = Lineage.restore(
-                folder,
-                manifest,
-                import_class(cls_path),
-                i,
-                env_factory,
-                eval_env_factory,
-                protocol,
-                seed,
-                offline_data=offline_data[i],
-                log_interval=log_interval,
-            )
-        except RunDirError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - one clear error naming the lineage's files, not a traceback
-            raise RunDirError(
-                f"lineage '{manifest.get('name')}' cannot be restored from '{folder}' ({type(exc).__name__}: "
-                f"{str(exc)[:300]}). Its files passed the integrity checks, so they were written by another "
-                "library version or edited. Fix: restore the folder from a backup, or start a new run_dir."
-            ) from None
-        lineages.append(lineage)
-    return lineages
-
-
-def check_lineage_files(folder: Path, manifest: Mapping[str, Any]) -> None:
-    """Refuse, naming the file, a lineage whose committed files are missing, truncated or corrupt."""
-    fix = "restore it from a backup, or start a new run_dir (a committed file cannot be rebuilt)."
-    t = int(manifest["iteration"])
-    check_zip_file(
-        folder / manifest["model"], f"model of lineage '{manifest['name']}' after iteration {t}", fix, require=SB3_ZIP
-    )
-    rng = read_json_file(folder / manifest["rng"], f"RNG streams of lineage '{manifest['name']}'", fix)
-    if not isinstance(rng, dict) or "rng" not in rng:
-        raise RunDirError(f"'{folder / manifest['rng']}' is not an RNG-stream file (no 'rng' key). Fix: {fix}")
-    if manifest["buffer_mode"] == "rows":
-        for k in range(t + 1):
-            check_zip_file(
-                folder / f"buffer_it{k}.npz", f"replay-buffer rows of iteration {k}", fix, require=("__rows__.npy",)
-            )
-    elif not (folder / manifest["buffer"]).is_file():
-        raise RunDirError(f"'{folder / manifest['buffer']}' (the replay buffer) is missing. Fix: {fix}")
-
-
-def run_progress(run_dir: str | os.PathLike[str]) -> list[str]:
-    """Files showing that a run has spent budget past its start (finished iterations, best policy, journal).
-
-    A run killed before its first commit leaves only ``config.json`` and the π⁰ files (``model_it0``,
-    ``rng_it0``, ``buffer_it0``): nothing spent on iterations, so it may start again.
-    """
-    run_dir = Path(run_dir)
-    found = [name for name in ("history.json", "inflight.json") if (run_dir / name).exists()]
-    best = run_dir / "best"
-    if best.is_dir() and any(not p.name.startswith(".") for p in best.iterdir()):
-        found.append("best/")
-    lineages = run_dir / "lineages"
-    if lineages.is_dir():
-        for path in sorted(lineages.glob("*/*_it*.*")):
-            k = path.name.partition("_it")[2].split(".")[0]
-            if k.isdigit() and int(k) >= 1:
-                found.append(str(path.relative_to(run_dir)))
-                break
-    return found
-
-
-def read_state(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
-    """The committed ``state.json`` of a run dir, or one clear error with the way to recover.
-
-    :raises RunDirError: missing while the run has progress (:func:`run_progress`), unreadable, or another format
-    """
-    run_dir = Path(run_dir)
-    path = run_dir / "state.json"
-    progress = run_progress(run_dir)
-    spent = ""
-    history = run_dir / "history.json"
-    if history.is_file():
-        try:
-            records = json.loads(history.read_text())
-            if records:
-                spent = f" It had finished {len(records)} iterations ({records[-1].get('transitions_spent')} transitions)."
-        except (OSError, ValueError, AttributeError):
-            pass
-    fix = (
-        "state.json is the run's commit point (selection state, budget ledger, lineage manifests) and cannot be "
-        "rebuilt from the other files: restore it from a backup (e.g. a copy of the whole run dir), or start a new "
-        "run_dir (that run's budget would be spent again)." + spent
-    )
-    if not path.exists():
-        raise RunDirError(
-            f"'{path}' is missing but the run has made progress ({', '.join(progress[:3])} exist); resuming would "
-            f"silently restart it and forget the budget already spent. Fix: {fix}"
-        )
-    state = read_json_file(path, "the run's commit point", fix)
-    if not isinstance(state, dict) or state.get("format") != RUN_FORMAT:
-        raise RunDirError(f"'{path}' is not an {RUN_FORMAT} state file. Fix: {fix}")
-    return state
