@@ -6,7 +6,7 @@ One experiment seed ``s`` lives in its own run directory ``<root>/<name>/seed_<s
                              another config is refused)
     candidates/<name>/       model.zip (pretrained π⁰) + candidate.json (spec, seed, time)
     online_settings.json     budget, step counts, rule... the online stage was started with
-    online/                  ActiveO2O's run dir (``sb3_active.online.manager``): state.json is its
+    online/                  ActiveO2O's run dir (``sb3_active.online.rundir``): state.json is its
                              commit point (history, best policy, ledger), best/ the best policy
     tb/                      TensorBoard logs (pretraining and online, one folder per lineage)
     bank/                    curve-bank recording: one JSON per lineage (resumable), bank.json
