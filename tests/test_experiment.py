@@ -14,7 +14,7 @@ from sb3_active.experiments.experiment import (
     _selector_kwargs,
     ensure_dataset,
     load_pretrained,
-    online_iterations,
+    online_plan,
     prepare_run_dir,
     pretrain_candidates,
     record_bank,
@@ -26,7 +26,8 @@ from sb3_active.experiments.experiment import (
 def test_stages_write_the_run_directory_layout(tiny_experiment):
     config, root = tiny_experiment
     data = ensure_dataset(config)
-    n_iterations, eval_cost = online_iterations(config, data)
+    plan = online_plan(config, data)
+    n_iterations, eval_cost = plan.n_iterations, plan.eval_cost
     assert (n_iterations, eval_cost) == (config.n_iterations, 200) == (5, 200)
     for seed in config.seeds:
         paths = run_paths(config, seed, root)
@@ -105,7 +106,7 @@ def test_bank_records_the_n_of_the_live_run_when_evaluating_by_episodes(tiny_exp
     bank = CurveBank.load(record_bank(config, 0, paths, data, workers=0, progress_bar=False))
     live = ActiveO2O(load_pretrained(config, paths, data), **_selector_kwargs(config, 0, paths, data))
     try:
-        assert bank.n_iterations == live.manager.plan(config.budget) == config.n_iterations == 2
+        assert bank.n_iterations == live.manager.plan(config.budget).n_iterations == config.n_iterations == 2
     finally:
         live.close()
     assert bank.eval_steps == 200 and bank.metadata["eval_episodes"] == 1

@@ -40,13 +40,14 @@ from sb3_active.experiments.layout import (
     write_json,
 )
 from sb3_active.experiments.parallel import Job, run_jobs
+from sb3_active.selection.budget import OnlinePlan
 
 __all__ = [
     "ExperimentError",
     "RunPaths",
     "ensure_dataset",
     "load_pretrained",
-    "online_iterations",
+    "online_plan",
     "prepare_run_dir",
     "pretrain_candidate",
     "pretrain_candidates",
@@ -392,30 +393,27 @@ def _load_job_data(dataset_id: str, env_wrappers: Any) -> Any:
     return wrapped_data(load_dataset(dataset_id), env_wrappers)
 
 
-def online_iterations(config: ExperimentConfig, data: Any) -> tuple[int, int]:
-    """``(N, eval_cost)`` of the online stage, planned exactly as the live run plans them.
+def online_plan(config: ExperimentConfig, data: Any) -> OnlinePlan:
+    """The online stage's plan (N, the evaluation's cost bound), made exactly as the live run makes it.
 
     The evaluation's cost bound is the live run's (``EvaluationProtocol.cost_bound`` on the
     dataset's evaluation env: ``eval_steps``, or ``eval_episodes ×`` its time limit), and N is the
-    selection core's (``selection.budget.check_budget``), so a curve bank records the N the live run spends.
+    selection core's (``selection.budget.OnlinePlan``), so a curve bank records the N the live run spends.
 
     :raises BudgetError: the budget cannot pay for what the rule needs
     """
     from sb3_active.online.envs import dataset_env_factories
     from sb3_active.online.evaluation import EvaluationProtocol
-    from sb3_active.selection.budget import check_budget
 
     eval_env = dataset_env_factories(data, config.fixed_reset_seed)[1]()
     try:
         eval_cost = EvaluationProtocol(config.eval_steps, config.eval_episodes).cost_bound(eval_env)
     finally:
         eval_env.close()
-    rule = config.selection_rule()
-    n = check_budget(
-        rule, len(config.candidates), config.budget, config.train_steps, eval_cost,
+    return OnlinePlan.make(
+        config.selection_rule(), len(config.candidates), config.budget, config.train_steps, eval_cost,
         evaluate_pretrained=config.evaluate_pretrained,
     )
-    return n, eval_cost
 
 
 # ---------------------------------------------------------------------------- pretraining
@@ -610,7 +608,7 @@ def pretrain_candidates(
         if fine_tune_horizon is None:
             if data is None:
                 data = _load_job_data(_dataset_ref(config), config.env_wrappers)
-            fine_tune_horizon = online_iterations(config, data)[0] * config.train_steps
+            fine_tune_horizon = online_plan(config, data).n_iterations * config.train_steps
         jobs.append(
             Job(
                 name=f"pretrain {candidate.name}",
@@ -743,11 +741,11 @@ def select(
         models = load_pretrained(config, paths, data)
         write_json(settings_file, settings)
         selector = ActiveO2O(models, **_selector_kwargs(config, seed, paths, data))
-    n_iterations, eval_cost = online_iterations(config, data)
+    plan = online_plan(config, data)
     _say(
         f"Online stage: rule '{config.rule}', budget {config.budget} transitions = "
-        + (f"{len(config.candidates)} pretrained evaluations of {eval_cost} + " if config.evaluate_pretrained else "")
-        + f"{n_iterations} iterations of {config.train_steps} train + {eval_cost} eval"
+        + (f"{plan.n_lineages} pretrained evaluations of {plan.eval_cost} + " if plan.evaluate_pretrained else "")
+        + f"{plan.n_iterations} iterations of {plan.train_steps} train + {plan.eval_cost} eval"
     )
     # the candidates' zoo callbacks (``callback:``), one fresh set per lineage (save paths moved per lineage)
     zoo_callbacks = {c.name: build_callbacks(c) for c in config.candidates if c.callbacks}
@@ -843,8 +841,9 @@ def record_bank(
     """
     from sb3_active.selection.bank import CurveBank
 
-    live_n, eval_cost = online_iterations(config, data)
-    n = live_n if n_iterations is None else int(n_iterations)
+    plan = online_plan(config, data)
+    eval_cost = plan.eval_cost
+    n = plan.n_iterations if n_iterations is None else int(n_iterations)
     load_pretrained(config, paths, data, names=[])  # checks every candidate is pretrained
     records: list[dict[str, Any] | None] = [None] * len(config.candidates)
     jobs: list[Job] = []

@@ -41,7 +41,7 @@ from sb3_active.online.history import HISTORY_NUMBERS, HistoryRecord
 from sb3_active.online.journal import Journal, interrupted_iteration, lost_transitions
 from sb3_active.online.lineage import Lineage
 from sb3_active.online.rundir import RUN_FORMAT, RUN_VERSION, SB3_ZIP, RunDir
-from sb3_active.selection.budget import check_budget, iterations_in_budget
+from sb3_active.selection.budget import OnlinePlan, iterations_in_budget
 from sb3_active.selection.rules import SelectionRule
 from sb3_active.selection.state import SelectionState
 from sb3_active.storage import (
@@ -159,12 +159,12 @@ class ActiveSelectionManager:
         return None if self.ledger is None else self.ledger.budget
 
     # ------------------------------------------------------------------------------------ planning
-    def plan(self, budget: int) -> int:
-        """Check ``budget`` for the rule and the lineages before anything is spent; return N.
+    def plan(self, budget: int) -> OnlinePlan:
+        """Check ``budget`` for the rule and the lineages before anything is spent; return the run's plan (N and costs).
 
         :raises BudgetError: the budget cannot pay for what the rule needs (``selection.budget.check_budget``)
         """
-        n_iterations = check_budget(
+        plan = OnlinePlan.make(
             self.rule, len(self.lineages), budget, self.train_steps, self.eval_cost,
             evaluate_pretrained=self.evaluates_pretrained,
         )
@@ -174,7 +174,7 @@ class ActiveSelectionManager:
                 f"learn(budget={budget}) cannot change it (the horizon of every forecast depends on it). "
                 f"Fix: call learn(budget={self.ledger.budget}) to resume, or start a new run_dir."
             )
-        return n_iterations
+        return plan
 
     # ------------------------------------------------------------------------------------- the loop
     def run(self, budget: int, progress_bar: bool = False, callback: Any = None) -> None:
@@ -189,7 +189,7 @@ class ActiveSelectionManager:
                 f"an iteration of this run was interrupted in this process, so its in-memory lineage is half "
                 f"fine-tuned. Fix: reopen the run with ActiveO2O.load({str(self.run_dir)!r}) to resume it from disk."
             )
-        n_iterations = self.plan(budget)
+        n_iterations = self.plan(budget).n_iterations
         self._run_selection_callbacks = [*self.selection_callbacks, *extra_selection]
         self.lineage_callbacks = [
             [copy_for_lineage(c, lineage.dirname) for c in (*self.sb3_callbacks, *extra_sb3, *own.get(i, ()))]

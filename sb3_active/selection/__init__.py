@@ -4,7 +4,7 @@ curve banks with exact replay (:mod:`.bank`), synthetic banks (:mod:`.synthetic`
 dynamic-programming solver for known-distribution problems (:mod:`.known_distributions`)."""
 
 from sb3_active.selection.bank import CurveBank, Outcome, replay
-from sb3_active.selection.budget import check_budget, iterations_in_budget
+from sb3_active.selection.budget import OnlinePlan, check_budget, iterations_in_budget
 from sb3_active.selection.forecasting import Forecast, forecast, forecast_horizon
 from sb3_active.selection.rules import RULES, SelectionRule, make_rule, rule_parameters
 from sb3_active.selection.state import SelectionState
@@ -13,6 +13,7 @@ __all__ = [
     "RULES",
     "CurveBank",
     "Forecast",
+    "OnlinePlan",
     "Outcome",
     "SelectionRule",
     "SelectionState",

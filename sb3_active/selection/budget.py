@@ -1,12 +1,15 @@
-"""Budget arithmetic: how many iterations a budget of transitions pays for, and whether it is enough for a rule."""
+"""Budget arithmetic: how many iterations a budget of transitions pays for, whether it is enough for a rule,
+and the :class:`OnlinePlan` that holds the answer once for a run."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 from sb3_active.errors import BudgetError
 from sb3_active.numbers import is_whole_number
 from sb3_active.selection.rules.base import SelectionRule
 
-__all__ = ["check_budget", "iterations_in_budget"]
+__all__ = ["OnlinePlan", "check_budget", "iterations_in_budget"]
 
 def iterations_in_budget(budget: int, train_steps: int, eval_steps: int) -> int:
     """``N = budget // (train_steps + eval_steps)``: the fine-tuning iterations ``budget`` transitions pay for.
@@ -86,3 +89,51 @@ def check_budget(
             f"window is never filled. Fix: a window between 3 and {longest}, or a larger budget."
         )
     return n_iterations
+
+
+@dataclass(frozen=True)
+class OnlinePlan:
+    """How one online run spends its budget: computed once, by :meth:`make`, and passed down.
+
+    :param budget: the online budget, in environment transitions (training + evaluation)
+    :param n_lineages: K, the candidates
+    :param train_steps: fine-tuning transitions per iteration
+    :param eval_cost: the most transitions one evaluation can take (``eval_steps``, or ``eval_episodes ×`` the
+        eval env's time limit): what the budget plans per evaluation
+    :param evaluate_pretrained: every pretrained policy π⁰ is evaluated first, charged
+    :param n_iterations: N, the fine-tuning iterations the budget pays for
+    """
+
+    budget: int
+    n_lineages: int
+    train_steps: int
+    eval_cost: int
+    evaluate_pretrained: bool
+    n_iterations: int
+
+    @classmethod
+    def make(
+        cls,
+        rule: SelectionRule,
+        n_lineages: int,
+        budget: int,
+        train_steps: int,
+        eval_cost: int,
+        evaluate_pretrained: bool = False,
+    ) -> OnlinePlan:
+        """The plan of ``rule`` on ``n_lineages`` candidates, checked by :func:`check_budget` before anything is spent.
+
+        :raises BudgetError: the budget cannot pay for what the rule needs, or a count is not an integer
+        """
+        n = check_budget(rule, n_lineages, budget, train_steps, eval_cost, evaluate_pretrained=evaluate_pretrained)
+        return cls(int(budget), int(n_lineages), int(train_steps), int(eval_cost), bool(evaluate_pretrained), n)
+
+    @property
+    def iteration_cost(self) -> int:
+        """Transitions one fine-tuning iteration may take: ``train_steps + eval_cost``."""
+        return self.train_steps + self.eval_cost
+
+    @property
+    def pretrained_cost(self) -> int:
+        """Transitions the evaluations of the K pretrained policies may take (0 without ``evaluate_pretrained``)."""
+        return self.n_lineages * self.eval_cost if self.evaluate_pretrained else 0
