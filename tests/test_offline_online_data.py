@@ -318,3 +318,91 @@ def test_iql_paper_recipe_decays_the_actor_rate_by_a_cosine_in_pretraining_only(
     lrs.clear()
     model.learn(2)
     np.testing.assert_allclose(lrs, [3e-4, 3e-4])
+
+
+# ---------------------------------------------------------------------- ReBRAC's paper recipe online
+def test_rebrac_paper_recipe_fine_tunes_with_corls_online_rate_and_batch():
+    model = ReBRAC("MlpPolicy", _StepEnv(), recipe="paper", policy_kwargs=dict(TINY), seed=0, device="cpu")
+    data = offline_data()
+    seen: list[tuple[bool, int, float, float]] = []
+    original = model._gradient_step
+
+    def spy(batch):
+        lrs = (model.critic.optimizer.param_groups[0]["lr"], model.actor.optimizer.param_groups[0]["lr"])
+        seen.append((model._online_phase, batch.observations.shape[0], *lrs))
+        return original(batch)
+
+    model._gradient_step = spy
+    model.pretrain(data, 2)
+    model.learn(3)
+    assert seen[:2] == [(False, 1024, 1e-3, 1e-3)] * 2  # offline: CORL's hopper-medium lr and batch
+    assert seen[2:] == [(True, 256, 3e-4, 3e-4)] * 3  # online: CORL's finetune lr 3e-4, batch 256
+    assert model.logger.name_to_value["train/learning_rate"] == 3e-4
+    model._online_phase = False
+    assert model._optimizer_schedules()[0][1](1.0) == 1e-3  # the offline schedule is untouched
+
+
+def test_rebrac_budget_decay_spans_the_planned_fine_tuning():
+    def decay(**kwargs):
+        return ReBRAC("MlpPolicy", _StepEnv(), policy_kwargs=dict(TINY), device="cpu",
+                      online_actor_bc_decay_steps="budget", **kwargs)
+
+    model = decay()
+    with pytest.raises(ValueError, match="fine_tune_horizon"):
+        model.bc_decay_steps()
+    model.fine_tune_horizon = 300  # planned online transitions
+    assert model.bc_decay_steps() == 300
+    model.n_online_steps, model._online_phase = 150, True
+    np.testing.assert_allclose(model.bc_coefficients()[0], 0.5 * model.beta_actor)  # the floor from H / 2 on
+    model.n_online_steps = 30
+    np.testing.assert_allclose(model.bc_coefficients()[0], 0.9 * model.beta_actor)
+    two_per_step = decay(gradient_steps=2)
+    two_per_step.fine_tune_horizon = 300
+    assert two_per_step.bc_decay_steps() == 600  # H counts gradient steps: 2 per transition
+    every_other = decay(train_freq=2)
+    every_other.fine_tune_horizon = 300
+    assert every_other.bc_decay_steps() == 150
+    first_call = decay(offline_sampling="online")
+    first_call.learn(7)  # no planned budget: the first learn() call's
+    assert first_call.fine_tune_horizon == 7 and first_call.bc_decay_steps() == 7
+    with pytest.raises(ValueError, match="online_actor_bc_decay_steps"):
+        ReBRAC("MlpPolicy", _StepEnv(), device="cpu", online_actor_bc_decay_steps="half")
+
+
+def test_lineage_gives_rebrac_the_runs_planned_fine_tuning():
+    from sb3_active.online.recording import record_lineage
+
+    model = ReBRAC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(TINY), device="cpu", seed=0, batch_size=16,
+                   offline_sampling="online", online_actor_bc_decay_steps="budget")
+    record_lineage(model, "Pendulum-v1", n_iterations=3, train_steps=10, eval_steps=200, seed=0)
+    # N · train_steps of the run, not the 10 transitions of each learn() call
+    assert model.fine_tune_horizon == 30 and model.bc_decay_steps() == 30 and model.n_online_steps == 30
+
+
+# ---------------------------------------------------------------------- Cal-QL: rows of a running episode
+def test_partial_returns_to_go_of_a_running_episode_are_the_sums_so_far():
+    buffer = OfflineReplayBuffer(50, OBS, ACT, device="cpu", sampling="online")
+    buffer.set_returns_to_go_gamma(0.9, running="partial")
+    for k, r in {0: 1.0, 1: 2.0, 2: 3.0, 3: 4.0, 4: 5.0}.items():
+        add(buffer, k, r, terminated=k == 2)
+        if k == 1:  # episode A running: d3rlpy's partial sums
+            np.testing.assert_allclose(buffer.returns_to_go[:2, 0], [1 + 0.9 * 2, 2], rtol=1e-6)
+    np.testing.assert_allclose(buffer.returns_to_go[:3, 0], [1 + 0.9 * 2 + 0.81 * 3, 2 + 0.9 * 3, 3], rtol=1e-6)
+    np.testing.assert_allclose(buffer.returns_to_go[3:5, 0], [4 + 0.9 * 5, 5], rtol=1e-6)  # B running
+    batch = buffer.sample(200, returns_to_go_gamma=0.9)
+    assert th.isfinite(batch.returns_to_go).all()  # every online row is bounded
+    with pytest.raises(ValueError, match="running returns-to-go"):
+        buffer.set_returns_to_go_gamma(0.9, running="bootstrap")
+
+
+def test_calql_running_returns_to_go_switch():
+    default = CalQL("MlpPolicy", _StepEnv(), policy_kwargs=dict(TINY), device="cpu", n_action_samples=2)
+    assert default.replay_buffer.running_returns_to_go == "none"
+    model = CalQL("MlpPolicy", _StepEnv(), policy_kwargs=dict(TINY), seed=0, device="cpu", n_action_samples=2,
+                  running_returns_to_go="partial")
+    data = offline_data()
+    model.pretrain(data, 2)
+    model.learn(12)  # two finished episodes (rows 0-9) and two rows (rewards 1, 2) of a running one
+    np.testing.assert_allclose(model.replay_buffer.returns_to_go[10:12, 0], [1 + model.gamma * 2, 2], rtol=1e-6)
+    with pytest.raises(ValueError, match="running_returns_to_go"):
+        CalQL("MlpPolicy", _StepEnv(), device="cpu", running_returns_to_go="bootstrap")

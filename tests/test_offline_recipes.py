@@ -29,6 +29,10 @@ def test_default_recipe_is_d3rlpys():
     rebrac = ReBRAC("MlpPolicy", env)
     assert not rebrac.critic.q_net.layer_norm and rebrac.policy.net_arch == [256, 256]
     assert (rebrac.online_actor_bc_min_scale, rebrac.online_critic_bc) == (0.5, False)
+    assert not rebrac.normalize_observations and (rebrac.beta_actor, rebrac.beta_critic) == (0.001, 0.01)
+    assert (rebrac.online_learning_rate, rebrac.online_batch_size, rebrac.exploration_noise) == (None, None, 0.1)
+    assert rebrac.online_actor_bc_decay_steps == 1_000_000 and rebrac.bc_decay_steps() == 1_000_000
+    assert CalQL("MlpPolicy", env).running_returns_to_go == "none"
     iql = IQL("MlpPolicy", env)
     assert (iql.reward_scale, iql.actor_lr_decay) == (1.0, "none")
     for cls in (CQL, CalQL):
@@ -48,6 +52,13 @@ def test_paper_recipe_changes_what_the_table_says():
     assert TD3BC("MlpPolicy", env, recipe="paper").normalize_observations
     rebrac = ReBRAC("MlpPolicy", env, recipe="paper")
     assert rebrac.critic.q_net.layer_norm and rebrac.policy.net_arch == [256, 256, 256]
+    # CORL configs/offline/rebrac/hopper/medium_v2.yaml + d3rlpy's observation scaler
+    assert rebrac.normalize_observations and (rebrac.beta_actor, rebrac.beta_critic) == (0.01, 0.01)
+    assert (rebrac.learning_rate, rebrac.batch_size) == (1e-3, 1024)  # offline: unchanged
+    # CORL algorithms/finetune/rebrac.py: lr 3e-4, batch 256, no exploration noise, decay over the budget
+    assert (rebrac.online_learning_rate, rebrac.online_batch_size) == (3e-4, 256)
+    assert rebrac.exploration_noise == 0.0 and rebrac.action_noise is None
+    assert rebrac.online_actor_bc_decay_steps == "budget"
     iql = IQL("MlpPolicy", env, recipe="paper")
     assert (iql.reward_scale, iql.actor_lr_decay) == ("return_range", "cosine")
     for cls in (CQL, CalQL):

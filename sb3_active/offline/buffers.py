@@ -13,9 +13,14 @@ Monte-Carlo returns-to-go of online transitions (Cal-QL): once
 ``G_k = r_k + gamma G_{k+1}`` written for all its rows the moment it ends, whether
 it ends by termination or by truncation (time limit). Conventions:
 
-* an episode still running has no return yet: its rows carry ``-inf`` (no bound);
-  a partial sum would be a bound only for non-negative rewards, and the official
-  Cal-QL code likewise bounds by returns of collected, finished trajectories;
+* an episode still running has no return yet: by default (``running="none"``) its rows
+  carry ``-inf`` (no bound). Why: a partial sum is a lower bound of the return only where
+  the rewards still to come are non-negative, and the official Cal-QL code likewise bounds
+  by the returns of collected, finished trajectories only. ``running="partial"`` gives them
+  d3rlpy's value instead, the discounted sum of the rewards observed so far (d3rlpy's
+  ``BasicTransitionPicker`` takes ``rewards_to_go = episode.rewards[index:]`` of the episode
+  being written, and its ``ExperienceWriter`` makes those rows sampleable at once), updated at
+  every step; at the episode's end it becomes the full return, as in the default;
 * a truncated episode gets the return observed up to the time limit, with no
   bootstrap: the same convention as the offline rows (``OfflineData.returns_to_go``)
   and as the official Cal-QL code, which sums each collected trajectory to its end.
@@ -47,6 +52,8 @@ from stable_baselines3.common.vec_env import VecNormalize
 from sb3_active.data import DatasetError, OfflineData
 
 SAMPLING_MODES = ("union", "mixed", "online")
+#: returns-to-go of the rows of a running online episode: none (-inf) or the partial discounted sum
+RUNNING_RETURNS = ("none", "partial")
 
 
 class OfflineReplaySamples(NamedTuple):
@@ -233,6 +240,7 @@ class OfflineReplayBuffer(ReplayBuffer):
         # Monte-Carlo returns-to-go of the online rows, -inf until their episode ends
         self.returns_to_go = np.full((self.buffer_size, self.n_envs), -np.inf, dtype=np.float32)
         self.returns_to_go_gamma: float | None = None
+        self.running_returns_to_go = "none"  # rows of running episodes: "none" (-inf) or "partial"
         self.episode_lengths = np.zeros(self.n_envs, dtype=np.int64)  # rows of each env's running episode
         self.n_finished_episodes = 0
 
@@ -248,12 +256,21 @@ class OfflineReplayBuffer(ReplayBuffer):
         self.online_fraction = float(online_fraction)
         self.mixed_min_online = int(mixed_min_online)
 
-    def set_returns_to_go_gamma(self, gamma: float) -> None:
+    def set_returns_to_go_gamma(self, gamma: float, running: str = "none") -> None:
         """Compute the Monte-Carlo return-to-go of every online episode, discounted by ``gamma``,
-        when it ends (Cal-QL). Episodes that ended before this call keep ``-inf``."""
+        when it ends (Cal-QL). Episodes that ended before this call keep ``-inf``.
+
+        :param running: the rows of an episode still running: ``"none"`` (``-inf``, no bound) or
+            ``"partial"`` (the discounted sum of its rewards so far, d3rlpy's); see the module docstring
+        """
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"gamma must lie in [0, 1], got {gamma}")
+        if running not in RUNNING_RETURNS:
+            raise ValueError(
+                f"running returns-to-go must be one of {', '.join(RUNNING_RETURNS)}, got {running!r}"
+            )
         self.returns_to_go_gamma = float(gamma)
+        self.running_returns_to_go = running
 
     def attach(self, data: OfflineData) -> None:
         """Reference ``data`` (no copy) as the offline part of this buffer."""
@@ -293,7 +310,15 @@ class OfflineReplayBuffer(ReplayBuffer):
         self.returns_to_go[row] = -np.inf  # the row may hold an older episode's value
         super().add(obs, next_obs, action, reward, done, infos)
         self.episode_lengths += 1
-        for env in np.flatnonzero(np.asarray(done).reshape(-1)):
+        ended = np.asarray(done).reshape(-1).astype(bool)
+        if self.returns_to_go_gamma is not None and self.running_returns_to_go == "partial":
+            for env in np.flatnonzero(~ended):  # G_k += gamma^(t - k) r_t over the running episode's rows
+                length = int(min(self.episode_lengths[env], self.buffer_size))
+                rows = (row - np.arange(length)) % self.buffer_size  # newest (t) first
+                self.returns_to_go[row, env] = 0.0
+                powers = np.power(self.returns_to_go_gamma, np.arange(length), dtype=np.float64)
+                self.returns_to_go[rows, env] += (float(self.rewards[row, env]) * powers).astype(np.float32)
+        for env in np.flatnonzero(ended):
             length = int(min(self.episode_lengths[env], self.buffer_size))
             if self.returns_to_go_gamma is not None:
                 rows = (row - np.arange(length)) % self.buffer_size  # last row first
@@ -318,6 +343,8 @@ class OfflineReplayBuffer(ReplayBuffer):
             self.episode_lengths = np.zeros(self.n_envs, dtype=np.int64)
             self.n_finished_episodes = int(self.dones.any()) if self.pos or self.full else 0
             self.mixed_min_online = 1000
+        if "running_returns_to_go" not in state:  # pickled before the "partial" option existed
+            self.running_returns_to_go = "none"
 
     # ------------------------------------------------------------------ sampling
     def sample(  # type: ignore[override]

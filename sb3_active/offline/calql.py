@@ -9,7 +9,7 @@ import torch as th
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
-from sb3_active.offline.buffers import OfflineReplaySamples
+from sb3_active.offline.buffers import RUNNING_RETURNS, OfflineReplaySamples
 from sb3_active.offline.cql import CQL
 from sb3_active.offline.losses import calql_lower_bound
 from sb3_active.offline.policies import OfflineSACPolicy
@@ -25,11 +25,23 @@ class CalQL(CQL):
     online rows of every finished online episode, whose discounted return-to-go the
     replay buffer writes the moment the episode ends (terminated or truncated: the
     observed return to the end, as for the offline rows and in the official Cal-QL
-    code). Rows of the episode still running carry ``-inf`` and are not bounded (their
-    return is not known yet). Fine-tuning mixes offline and online transitions 50/50
+    code).
+
+    Rows of the episode still running when a batch is drawn (``running_returns_to_go``):
+    ``"none"`` (default) gives them no bound (``-inf``: their return is not known yet);
+    ``"partial"`` bounds them by the discounted sum of the rewards observed so far, as d3rlpy
+    does (its transition picker sums ``episode.rewards[index:]`` of the episode being
+    written). The default stays "none" because the partial sum is a lower bound of the
+    return only while the rewards still to come are non-negative (a negative-reward task
+    would get a bound above the return, i.e. over-optimistic Q), because the official Cal-QL
+    code bounds by finished trajectories only, and because it is what the committed curve
+    banks were recorded with. Fine-tuning mixes offline and online transitions 50/50
     (``offline_sampling="mixed"``), drawing online rows once an online episode has ended
     or ``mixed_min_online`` transitions are stored. Other defaults: as ``CQL`` (d3rlpy
     2.x's ``CalQLConfig`` inherits ``CQLConfig``); ``recipe="paper"`` as ``CQL``'s.
+
+    :param running_returns_to_go: ``"none"`` or ``"partial"`` (above)
+    Other parameters: see ``CQL``.
     """
 
     _needs_returns_to_go: ClassVar[bool] = True
@@ -60,6 +72,7 @@ class CalQL(CQL):
         alpha_learning_rate: float = 1e-4,
         initial_alpha: float = 1.0,
         backup: str = "deterministic",
+        running_returns_to_go: str = "none",
         normalize_observations: bool = False,
         offline_sampling: str = "mixed",
         online_fraction: float = 0.5,
@@ -72,6 +85,12 @@ class CalQL(CQL):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
+        if running_returns_to_go not in RUNNING_RETURNS:
+            raise ValueError(
+                f"running_returns_to_go must be one of {', '.join(RUNNING_RETURNS)}, got {running_returns_to_go!r}. "
+                "Fix: 'none' (no bound for rows of a running online episode) or 'partial' (d3rlpy's partial sum)."
+            )
+        self.running_returns_to_go = running_returns_to_go  # read by _configure_buffer (in _setup_model)
         super().__init__(
             policy,
             env,

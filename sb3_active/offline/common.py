@@ -145,7 +145,9 @@ class OfflineAlgorithm:
             self.offline_sampling, self.online_fraction, getattr(self, "mixed_min_online", 1000)
         )
         if self._needs_returns_to_go:
-            self.replay_buffer.set_returns_to_go_gamma(self.gamma)
+            self.replay_buffer.set_returns_to_go_gamma(
+                self.gamma, getattr(self, "running_returns_to_go", "none")
+            )
 
     # ------------------------------------------------------------------ hooks for subclasses
     def _gradient_step(self, batch: OfflineReplaySamples) -> dict[str, th.Tensor]:
@@ -317,7 +319,9 @@ class OfflineAlgorithm:
         return self
 
 
-def _schedule_span(gradient_steps: int, schedule_steps: int | None, done_before: int) -> Callable[[int], float]:
+def _schedule_span(
+    gradient_steps: int, schedule_steps: int | None, done_before: int
+) -> Callable[[int], float]:
     """``k -> progress remaining`` after ``k`` steps of this pretraining call.
 
     Default (``schedule_steps=None``): the schedule spans this call alone, ``1 - k / gradient_steps``.

@@ -24,8 +24,22 @@ RECIPE_NAMES = ("d3rlpy", "paper")
 RECIPES: dict[str, dict[str, dict[str, Any]]] = {
     # Fujimoto & Gu 2021, sec. 5: states normalised by the dataset's mean / std.
     "td3bc": {"paper": {"normalize_observations": True}},
-    # Tarasov et al. 2023 (ReBRAC) / CORL: 3 x 256 hidden layers, LayerNorm in the critic.
-    "rebrac": {"paper": {"policy_kwargs": {"net_arch": [256, 256, 256], "critic_layer_norm": True}}},
+    # Tarasov et al. 2023 (ReBRAC), the authors' CORL code (file + value in ReBRAC's docstring):
+    # offline configs/offline/rebrac/hopper/medium_v2.yaml: 3 x 256, LayerNorm critic, BC 0.01 / 0.01;
+    # states standardised as d3rlpy's reproductions/offline/rebrac.py (StandardObservationScaler);
+    # online algorithms/finetune/rebrac.py: lr 3e-4, batch 256, expl_noise 0, BC decay over the online budget.
+    "rebrac": {
+        "paper": {
+            "policy_kwargs": {"net_arch": [256, 256, 256], "critic_layer_norm": True},
+            "normalize_observations": True,
+            "beta_actor": 0.01,
+            "beta_critic": 0.01,
+            "online_learning_rate": 3e-4,
+            "online_batch_size": 256,
+            "exploration_noise": 0.0,
+            "online_actor_bc_decay_steps": "budget",
+        }
+    },
     # Kostrikov et al. 2021, app. B: rewards x 1000 / (max - min episode return) on locomotion,
     # cosine decay of the actor learning rate over (pre)training.
     "iql": {"paper": {"reward_scale": "return_range", "actor_lr_decay": "cosine"}},

@@ -260,6 +260,8 @@ class Lineage:
             extra.append(
                 LineageProgressCallback(self.pretrain_steps, self.fine_tuned_steps, self.fine_tune_horizon)
             )
+            if hasattr(model, "fine_tune_horizon"):  # e.g. ReBRAC's BC decay over the planned fine-tuning
+                model.fine_tune_horizon = self.fine_tune_horizon
         with isolated_rng():
             if self.rng_state is None:
                 seed_global_rng(derive_seed(self.seed, self.index, KEY_STREAMS, 0))
