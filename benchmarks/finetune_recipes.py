@@ -9,10 +9,17 @@ episode), then fine-tune each for ``--online-steps`` environment transitions
 (10000, 10001, ...). Networks are ``--net`` (2 x 64 by default, for CPU time),
 float32.
 
-Resumable: one JSON per algorithm x seed in ``benchmarks/results/finetune_recipes/``;
-finished ones with the same settings are skipped. After every run the summary
-``benchmarks/results/finetune_recipes.{json,md,png}`` is rebuilt from all run files
-(``--table-only``: just rebuild it).
+``--recipe paper`` builds each model with ``recipe="paper"``; ReBRAC's then fine-tunes with
+CORL's online settings and decays its BC weight over the ``--online-steps`` budget
+(``model.fine_tune_horizon``, as a lineage of the online stage sets it; issue 23).
+
+Resumable: one JSON per algorithm x seed (x recipe, x nets other than 2 x 64) in
+``benchmarks/results/finetune_recipes/``, written after pretraining and after every
+evaluation (``"finished": false`` until the end); finished ones with the same settings are
+skipped, and an unfinished one restarts from its pretrained model when
+``benchmarks/work/finetune_recipes/`` still holds it (fine-tuning starts over). After every
+run the summary ``benchmarks/results/finetune_recipes.{json,md,png}`` is rebuilt from all
+run files (``--table-only``: just rebuild it).
 
 Usage::
 
@@ -71,12 +78,44 @@ def model_kwargs(algo: str, args: argparse.Namespace) -> dict[str, Any]:
         "recipe": args.recipe,
         "buffer_size": args.online_steps + 1,
     }
-    if algo == "rebrac":
+    if algo == "rebrac" and args.recipe == "d3rlpy":
         # CORL's finetune script decays over num_online_updates: here the whole online phase
+        # (the paper recipe does so itself: online_actor_bc_decay_steps="budget", see run_one)
         kwargs["online_actor_bc_decay_steps"] = args.online_steps
-    if args.recipe == "paper" and algo == "rebrac":
-        kwargs["policy_kwargs"] = {"net_arch": list(args.net), "critic_layer_norm": True}
     return kwargs
+
+
+def run_path(algo: str, args: argparse.Namespace) -> Path:
+    suffix = "" if args.recipe == "d3rlpy" else f"_{args.recipe}"
+    if list(args.net) != [64, 64]:
+        suffix += "_net" + "x".join(map(str, args.net))
+    return RUNS / f"{algo}_seed{args.seed}{suffix}.json"
+
+
+MODEL_SETTINGS = (
+    "learning_rate",
+    "batch_size",
+    "normalize_observations",
+    "beta_actor",
+    "beta_critic",
+    "online_learning_rate",
+    "online_batch_size",
+    "exploration_noise",
+    "online_actor_bc_decay_steps",
+)
+
+
+def model_settings(model: Any) -> dict[str, Any]:
+    """The hyperparameters a reader needs to tell recipes apart (those the model has)."""
+    out = {k: getattr(model, k) for k in MODEL_SETTINGS if hasattr(model, k)}
+    out["net_arch"] = list(model.policy_kwargs.get("net_arch", []))
+    out["critic_layer_norm"] = bool(model.policy_kwargs.get("critic_layer_norm", False))
+    if hasattr(model, "bc_decay_steps") and getattr(model, "fine_tune_horizon", None) is not None:
+        out["bc_decay_steps"] = model.bc_decay_steps()
+    return {
+        k: (v if isinstance(v, (int, float, str, bool, list)) or v is None else repr(v))
+        for k, v in out.items()
+    }
 
 
 def run_one(algo: str, args: argparse.Namespace, path: Path, command: str) -> dict[str, Any]:
@@ -96,11 +135,41 @@ def run_one(algo: str, args: argparse.Namespace, path: Path, command: str) -> di
         "finished": False,
     }
     cls = ALGORITHMS[algo]
-    model = cls("MlpPolicy", env, **model_kwargs(algo, args))
-    start = time.perf_counter()
-    model.pretrain(data, args.pretrain_steps, log_interval=max(args.pretrain_steps, 1))
-    record["pretrain_seconds"] = time.perf_counter() - start
+    saved = ROOT / "benchmarks" / "work" / "finetune_recipes" / f"{path.stem}_pretrained.zip"
+    old = json.loads(path.read_text()) if path.exists() else {}
+    if (
+        saved.exists()
+        and "pretrain_seconds" in old
+        and all(old.get(k) == v for k, v in settings(args, algo).items())
+    ):
+        model = cls.load(saved, env=env, device="cpu")  # resume: the same pretraining, done already
+        model.set_offline_data(data)
+        record["pretrain_seconds"] = old["pretrain_seconds"]
+        print(f"[{algo}] pretrained model reloaded from {saved.relative_to(ROOT)}", flush=True)
+    else:
+        model = cls("MlpPolicy", env, **model_kwargs(algo, args))
+        start = time.perf_counter()
+        model.pretrain(data, args.pretrain_steps, log_interval=max(args.pretrain_steps, 1))
+        record["pretrain_seconds"] = time.perf_counter() - start
+        saved.parent.mkdir(parents=True, exist_ok=True)
+        model.save(saved)
+    if hasattr(model, "fine_tune_horizon"):
+        model.fine_tune_horizon = args.online_steps  # the planned online budget, as a lineage sets it
+    record["model_settings"] = model_settings(model)
     steps, returns = [0], [evaluate(model, eval_env, args.episodes)]
+
+    def checkpoint(**more: Any) -> None:
+        record.update(
+            online_transitions=steps,
+            returns=returns,
+            mean_returns=[float(np.mean(r)) for r in returns],
+            **more,
+        )
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record, indent=1))
+        tmp.replace(path)
+
+    checkpoint(online_seconds=0.0)
     print(
         f"[{algo}] pretrained {args.pretrain_steps} steps in {record['pretrain_seconds']:.0f}s: "
         f"{np.mean(returns[0]):.1f}",
@@ -115,24 +184,24 @@ def run_one(algo: str, args: argparse.Namespace, path: Path, command: str) -> di
         steps.append(done)
         returns.append(evaluate(model, eval_env, args.episodes))
         print(f"[{algo}] online {done}: {np.mean(returns[-1]):.1f}", flush=True)
-    record.update(
-        online_seconds=time.perf_counter() - start,
-        online_transitions=steps,
-        returns=returns,
-        mean_returns=[float(np.mean(r)) for r in returns],
-        uptime_end=uptime(),
-        finished=True,
-    )
+        checkpoint(online_seconds=time.perf_counter() - start, uptime_end=uptime())
     if algo == "rebrac":  # the coefficients the last online step used
         model._online_phase, model.n_online_steps = True, model.n_online_steps - 1
         record["final_online_bc_coefficients"] = list(model.bc_coefficients())
-    path.write_text(json.dumps(record, indent=1))
+    checkpoint(online_seconds=time.perf_counter() - start, uptime_end=uptime(), finished=True)
     return record
 
 
 def label(run: dict[str, Any]) -> str:
     name = LABELS.get(run["algorithm"], run["algorithm"])
-    return name if run.get("recipe", "d3rlpy") == "d3rlpy" else f"{name} ({run['recipe']} recipe)"
+    if run.get("recipe", "d3rlpy") == "d3rlpy":
+        return name
+    if run["algorithm"] == "rebrac" and "model_settings" not in run:  # recorded before issue 23
+        return f"{name} ({run['recipe']} recipe of issue 9: LayerNorm critic only)"
+    text = f"{name} ({run['recipe']} recipe)"
+    if not run.get("finished"):
+        text += f" [unfinished: {run['online_transitions'][-1]} of {run['online_steps']} online transitions]"
+    return text
 
 
 def _first_half_min(run: dict[str, Any]) -> float:
@@ -214,7 +283,7 @@ def findings(runs: list[dict[str, Any]]) -> list[str]:
 
 def summarise(args: argparse.Namespace, command: str) -> None:
     runs = [json.loads(p.read_text()) for p in sorted(RUNS.glob("*.json"))]
-    runs = [r for r in runs if r.get("finished")]
+    runs = [r for r in runs if r.get("mean_returns")]  # unfinished ones too, labelled
     if not runs:
         return
     # the command that produced the runs (each run records its own; the first ones predate that field)
@@ -258,7 +327,7 @@ def summarise(args: argparse.Namespace, command: str) -> None:
         lines.append(f"- {label(r)} (seed {r['seed']}): {pts}")
     lines += ["", "Machine load:", ""]
     for r in runs:
-        lines.append(f"- {label(r)}: start `{r['uptime_start']}`; end `{r['uptime_end']}`")
+        lines.append(f"- {label(r)}: start `{r['uptime_start']}`; end `{r.get('uptime_end', 'n/a')}`")
     (RESULTS / "finetune_recipes.md").write_text("\n".join(lines) + "\n")
     try:
         import matplotlib
@@ -300,8 +369,7 @@ def main(argv: list[str] | None = None) -> int:
     os.chdir(ROOT)
     if not args.table_only:
         for algo in args.algos.split(","):
-            suffix = "" if args.recipe == "d3rlpy" else f"_{args.recipe}"
-            path = RUNS / f"{algo}_seed{args.seed}{suffix}.json"
+            path = run_path(algo, args)
             if path.exists():
                 old = json.loads(path.read_text())
                 if old.get("finished") and all(old.get(k) == v for k, v in settings(args, algo).items()):

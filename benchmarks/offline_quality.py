@@ -10,6 +10,11 @@ and the random-policy return. A return far below the dataset's average means a
 bug, not bad luck. The return is also measured at ``--evals`` evenly spaced points
 during pretraining (the learning curve).
 
+``--recipe paper`` builds ours with ``recipe="paper"``; ``--reference-settings reproduction``
+trains d3rlpy's side with the settings of its own reproduction script
+(``reproductions/offline/<algo>.py``, ReBRAC only) instead of its config defaults; ``--seed``
+seeds both sides. Each of these gets its own run file.
+
 Resumable: one JSON per algorithm × dataset in
 ``benchmarks/results/offline_quality_runs/``; finished ones (same steps, episodes,
 seed) are skipped. The table ``benchmarks/results/offline_quality.{md,json}`` is
@@ -83,10 +88,35 @@ def code_version() -> str:
 CODE_VERSION = code_version()
 
 
-def run_file(dataset_id: str, algo: str, library: str = "ours", net_arch: list[int] | None = None) -> Path:
+def command_line() -> str:
+    """This run's command, from the checkout's root (no absolute path of the machine)."""
+    script = Path(sys.argv[0]).resolve()
+    name = str(script.relative_to(ROOT)) if script.is_relative_to(ROOT) else script.name
+    return shlex.join([".venv/bin/python", name, *sys.argv[1:]])
+
+
+def run_file(
+    dataset_id: str,
+    algo: str,
+    library: str = "ours",
+    net_arch: list[int] | None = None,
+    variant: str = "",
+    seed: int = 0,
+) -> Path:
+    """``<dataset>__<algo>[__net..][__<variant>][__seed<n>][__d3rlpy].json``; ``variant``: a recipe or
+    d3rlpy settings other than the defaults (``paper``, ``reproduction``); seed 0 keeps the old names."""
     suffix = "" if library == "ours" else f"__{library}"
     net = "" if not net_arch else "__net" + "x".join(map(str, net_arch))
-    return RUNS / f"{dataset_id.replace('/', '__')}__{algo}{net}{suffix}.json"
+    var = f"__{variant}" if variant else ""
+    seeded = f"__seed{seed}" if seed else ""
+    return RUNS / f"{dataset_id.replace('/', '__')}__{algo}{net}{var}{seeded}{suffix}.json"
+
+
+def variant_of(args: argparse.Namespace, library: str) -> str:
+    """The run's non-default setting: ours' ``--recipe``, d3rlpy's ``--reference-settings`` ('' = defaults)."""
+    if library == "ours":
+        return "" if args.recipe == "d3rlpy" else args.recipe
+    return "" if args.reference_settings == "defaults" else args.reference_settings
 
 
 def parse_net_arch(text: str | None) -> list[int] | None:
@@ -154,6 +184,8 @@ def run_reference(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[
             str(work / f"quality_{slug}_{algo}_d3rlpy"),
             ",".join(map(str, checkpoints)),
             args.net_arch or "",
+            args.reference_settings,
+            str(args.seed),
         ],
         capture_output=True,
         text=True,
@@ -179,6 +211,7 @@ def run_reference(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[
         "dataset_id": dataset_id,
         "algo": algo,
         "library": "d3rlpy 2.8.1",
+        "settings": args.reference_settings,
         "steps": args.steps,
         "episodes": args.episodes,
         "seed": args.seed,
@@ -198,7 +231,7 @@ def run_reference(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[
         "steps_per_second": args.steps / reply["seconds"] if reply["seconds"] else None,
         "load_average": os.getloadavg(),
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-        "command": "cd " + shlex.quote(str(ROOT)) + " && " + shlex.join([".venv/bin/python", *sys.argv]),
+        "command": command_line(),
     }
 
 
@@ -212,7 +245,9 @@ def run_one(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[str, A
     data = load_dataset(dataset_id)
     env = data.make_env(eval=True)
     net_arch = parse_net_arch(args.net_arch)
-    extra = {} if net_arch is None else {"policy_kwargs": {"net_arch": net_arch}}
+    extra: dict[str, Any] = {} if net_arch is None else {"policy_kwargs": {"net_arch": net_arch}}
+    if args.recipe != "d3rlpy":
+        extra["recipe"] = args.recipe
     model = ALGORITHMS[algo]("MlpPolicy", env, seed=args.seed, verbose=0, device="cpu", **extra)
     curve = []
     done_steps = 0
@@ -235,6 +270,7 @@ def run_one(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[str, A
         "dataset_id": dataset_id,
         "algo": algo,
         "library": "sb3_active",
+        "recipe": args.recipe,
         "steps": args.steps,
         "episodes": args.episodes,
         "seed": args.seed,
@@ -259,7 +295,7 @@ def run_one(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[str, A
         "load_average": os.getloadavg(),
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         "code_version": CODE_VERSION,
-        "command": "cd " + shlex.quote(str(ROOT)) + " && " + shlex.join([".venv/bin/python", *sys.argv]),
+        "command": command_line(),
     }
 
 
@@ -289,12 +325,24 @@ def build_table(runs: list[dict[str, Any]]) -> str:
     def order(r: dict[str, Any]) -> tuple:
         ours = r.get("library", "sb3_active") == "sb3_active"
         nets = tuple(r.get("net_arch") or (256, 256))
-        return (r["dataset_id"], ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 99, nets, not ours)
+        variant = r.get("recipe", "d3rlpy") != "d3rlpy" or r.get("settings", "defaults") != "defaults"
+        return (
+            r["dataset_id"],
+            ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 99,
+            nets,
+            variant,
+            r.get("seed", 0),
+            not ours,
+        )
 
     for r in sorted(runs, key=order):
         label = LABELS.get(r["algo"], r["algo"])
+        if r.get("recipe", "d3rlpy") != "d3rlpy":
+            label += f' recipe="{r["recipe"]}"'
         if r.get("library", "sb3_active") != "sb3_active":
-            label += f" ({r['library']})"
+            label += f" ({r['library']}" + (f", {r['settings']} settings)" if r.get("settings", "defaults") != "defaults" else ")")
+        if r.get("seed", 0):
+            label += f", seed {r['seed']}"
         curve = ", ".join(f"{c['steps']:,}: {c['mean_return']:.0f}" for c in r["curve"])
         norm = r.get("normalized_vs_dataset")
         sps = r.get("steps_per_second")
@@ -327,6 +375,18 @@ def main(argv: list[str] | None = None) -> None:
         "--evals", type=int, default=4, help="evaluations during pretraining (the last at --steps)"
     )
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--recipe", default="d3rlpy", choices=("d3rlpy", "paper"), help="our models' recipe= (default d3rlpy)"
+    )
+    parser.add_argument(
+        "--only-reference", action="store_true", help="with --reference: run d3rlpy's side only (not ours)"
+    )
+    parser.add_argument(
+        "--reference-settings",
+        default="defaults",
+        choices=("defaults", "reproduction"),
+        help="d3rlpy's side: its config defaults, or its reproductions/offline/<algo>.py settings (rebrac)",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the machine is shared)")
     parser.add_argument("--force", action="store_true", help="re-run finished algorithm x dataset pairs")
     parser.add_argument(
@@ -349,11 +409,13 @@ def main(argv: list[str] | None = None) -> None:
     RUNS.mkdir(parents=True, exist_ok=True)
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
     if not args.table_only:
-        libraries = ["ours", "d3rlpy"] if args.reference else ["ours"]
+        libraries = (["d3rlpy"] if args.only_reference else ["ours", "d3rlpy"]) if args.reference else ["ours"]
         for dataset_id, algo, library in [
             (d, a, lib) for d in args.datasets for a in algos for lib in libraries
         ]:
-            path = run_file(dataset_id, algo, library, parse_net_arch(args.net_arch))
+            path = run_file(
+                dataset_id, algo, library, parse_net_arch(args.net_arch), variant_of(args, library), args.seed
+            )
             if path.exists() and not args.force:
                 old = json.loads(path.read_text())
                 if (old["steps"], old["episodes"], old["seed"]) == (args.steps, args.episodes, args.seed):
