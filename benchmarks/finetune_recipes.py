@@ -231,7 +231,8 @@ def reference_returns(dataset: str) -> dict[str, float]:
 def findings(runs: list[dict[str, Any]]) -> list[str]:
     """The two questions of issue 9, answered from the curves (one seed: read them as indications)."""
     by = {r["algorithm"]: r for r in runs if r.get("recipe", "d3rlpy") == "d3rlpy"}
-    paper = {r["algorithm"]: r for r in runs if r.get("recipe") == "paper"}
+    # the paper-recipe ReBRAC of issue 9 (LayerNorm critic only, 2 x 64); issue 23's runs are reported apart
+    paper = {r["algorithm"]: r for r in runs if r.get("recipe") == "paper" and "model_settings" not in r}
     out = [
         (
             "Findings (computed from the curves above; one seed, 5 evaluation episodes per point: differences "
@@ -275,9 +276,90 @@ def findings(runs: list[dict[str, Any]]) -> list[str]:
     if "rebrac" in paper:
         m = paper["rebrac"]["mean_returns"]
         out.append(
-            f'- ReBRAC with `recipe="paper"` (LayerNorm critic; nets as above): pretrained {m[0]:.0f}, '
-            f"mean of the last three evaluations {float(np.mean(m[-3:])):.0f}, best {max(m):.0f}."
+            f'- ReBRAC with `recipe="paper"` as of issue 9 (LayerNorm critic only; nets as above): pretrained '
+            f"{m[0]:.0f}, mean of the last three evaluations {float(np.mean(m[-3:])):.0f}, best {max(m):.0f}."
         )
+    out += rebrac_paper_findings(runs)
+    return out
+
+
+STUDY_SEEDS = (0, 1)
+STUDY_COMMAND = (
+    "OMP_NUM_THREADS=1 nice -n 19 .venv/bin/python benchmarks/finetune_recipes.py --algos rebrac --recipe paper "
+    "--net 256 256 256 --episodes 10 --eval-every 4000 --seed {seed}{more}"
+)
+REFERENCE_COMMAND = (
+    "OMP_NUM_THREADS=1 nice -n 19 .venv/bin/python benchmarks/offline_quality.py sb3active/hopper/medium-v0 "
+    "--algos rebrac --steps {steps} --evals 4 --episodes 10 --reference --only-reference "
+    "--reference-settings reproduction --seed {seed}"
+)
+
+
+def d3rlpy_reproduction_runs() -> list[dict[str, Any]]:
+    """offline_quality's runs of d3rlpy's ReBRAC with its reproduction settings (issue 23's reference)."""
+    runs = []
+    for path in sorted((RESULTS / "offline_quality_runs").glob("*__rebrac__reproduction*__d3rlpy.json")):
+        run = json.loads(path.read_text())
+        if run.get("settings") == "reproduction":
+            runs.append(run)
+    return runs
+
+
+def rebrac_paper_findings(runs: list[dict[str, Any]]) -> list[str]:
+    """Issue 23: ReBRAC's paper recipe (CORL's configuration) beside d3rlpy's reproduction settings."""
+    ours = sorted(
+        (
+            r
+            for r in runs
+            if r["algorithm"] == "rebrac" and r.get("recipe") == "paper" and "model_settings" in r
+        ),
+        key=lambda r: r["seed"],
+    )
+    reference = d3rlpy_reproduction_runs()
+    if not ours and not reference:
+        return []
+    out = [
+        "",
+        (
+            'ReBRAC `recipe="paper"` (issue 23: CORL\'s configuration, 3 x 256, LayerNorm critic, BC 0.01 / 0.01, '
+            "standardised states; online lr 3e-4, batch 256, no exploration noise, BC decay over the online "
+            "budget) beside d3rlpy 2.8.1 run with its own `reproductions/offline/rebrac.py` settings (3 x 256, "
+            "LayerNorm critic, BC 0.01 / 0.001, `StandardObservationScaler`), same dataset, same evaluation "
+            "(deterministic, reset seeds 10000+):"
+        ),
+        "",
+    ]
+    for r in ours:
+        m = r["mean_returns"]
+        state = "" if r.get("finished") else " (unfinished)"
+        out.append(
+            f"- ours, seed {r['seed']}{state}: pretrained ({r['pretrain_steps']} steps) {m[0]:.0f}; after "
+            f"{r['online_transitions'][-1]} online transitions {m[-1]:.0f} (best {max(m):.0f}; curve below); "
+            f"settings {json.dumps(r['model_settings'])}"
+        )
+    for r in reference:
+        curve = ", ".join(f"{c['steps']}: {c['mean_return']:.0f}" for c in r["curve"])
+        out.append(
+            f"- d3rlpy reproduction settings, seed {r['seed']}: {r['steps']} steps {r['mean_return']:.0f} "
+            f"± {r['std_return']:.0f} ({r['episodes']} episodes); curve {curve} (offline only: d3rlpy has no "
+            "ReBRAC fine-tuning recipe)"
+        )
+    done_ours = {r["seed"] for r in ours if r.get("finished") and r["pretrain_steps"] == 20_000}
+    done_ref = {(r["seed"], r["steps"]) for r in reference}
+    missing = [STUDY_COMMAND.format(seed=s, more="") for s in STUDY_SEEDS if s not in done_ours]
+    missing += [
+        REFERENCE_COMMAND.format(steps=20_000, seed=s) for s in STUDY_SEEDS if (s, 20_000) not in done_ref
+    ]
+    if not any(r["pretrain_steps"] == 100_000 for r in ours):
+        missing.append(STUDY_COMMAND.format(seed=0, more=" --pretrain-steps 100000"))
+    if (0, 100_000) not in done_ref:
+        missing.append(REFERENCE_COMMAND.format(steps=100_000, seed=0))
+    if missing:
+        out += [
+            "",
+            "Not run (2 shared CPU cores; about 0.1-0.2 s per 3 x 256 step at batch 1024): "
+            + "; ".join(f"`{c}`" for c in missing),
+        ]
     return out
 
 
