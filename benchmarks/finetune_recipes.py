@@ -89,6 +89,8 @@ def run_path(algo: str, args: argparse.Namespace) -> Path:
     suffix = "" if args.recipe == "d3rlpy" else f"_{args.recipe}"
     if list(args.net) != [64, 64]:
         suffix += "_net" + "x".join(map(str, args.net))
+    if args.pretrain_steps != 20_000:
+        suffix += f"_pre{args.pretrain_steps}"
     return RUNS / f"{algo}_seed{args.seed}{suffix}.json"
 
 

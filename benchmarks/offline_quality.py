@@ -102,12 +102,13 @@ def run_file(
     net_arch: list[int] | None = None,
     variant: str = "",
     seed: int = 0,
+    steps: int = 0,
 ) -> Path:
-    """``<dataset>__<algo>[__net..][__<variant>][__seed<n>][__d3rlpy].json``; ``variant``: a recipe or
-    d3rlpy settings other than the defaults (``paper``, ``reproduction``); seed 0 keeps the old names."""
+    """``<dataset>__<algo>[__net..][__<variant>_<steps>][__seed<n>][__d3rlpy].json``; ``variant``: a recipe
+    or d3rlpy settings other than the defaults (``paper``, ``reproduction``); seed 0 keeps the old names."""
     suffix = "" if library == "ours" else f"__{library}"
     net = "" if not net_arch else "__net" + "x".join(map(str, net_arch))
-    var = f"__{variant}" if variant else ""
+    var = f"__{variant}_{steps}" if variant else ""
     seeded = f"__seed{seed}" if seed else ""
     return RUNS / f"{dataset_id.replace('/', '__')}__{algo}{net}{var}{seeded}{suffix}.json"
 
@@ -340,7 +341,9 @@ def build_table(runs: list[dict[str, Any]]) -> str:
         if r.get("recipe", "d3rlpy") != "d3rlpy":
             label += f' recipe="{r["recipe"]}"'
         if r.get("library", "sb3_active") != "sb3_active":
-            label += f" ({r['library']}" + (f", {r['settings']} settings)" if r.get("settings", "defaults") != "defaults" else ")")
+            label += f" ({r['library']}" + (
+                f", {r['settings']} settings)" if r.get("settings", "defaults") != "defaults" else ")"
+            )
         if r.get("seed", 0):
             label += f", seed {r['seed']}"
         curve = ", ".join(f"{c['steps']:,}: {c['mean_return']:.0f}" for c in r["curve"])
@@ -409,12 +412,20 @@ def main(argv: list[str] | None = None) -> None:
     RUNS.mkdir(parents=True, exist_ok=True)
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
     if not args.table_only:
-        libraries = (["d3rlpy"] if args.only_reference else ["ours", "d3rlpy"]) if args.reference else ["ours"]
+        libraries = (
+            (["d3rlpy"] if args.only_reference else ["ours", "d3rlpy"]) if args.reference else ["ours"]
+        )
         for dataset_id, algo, library in [
             (d, a, lib) for d in args.datasets for a in algos for lib in libraries
         ]:
             path = run_file(
-                dataset_id, algo, library, parse_net_arch(args.net_arch), variant_of(args, library), args.seed
+                dataset_id,
+                algo,
+                library,
+                parse_net_arch(args.net_arch),
+                variant_of(args, library),
+                args.seed,
+                args.steps,
             )
             if path.exists() and not args.force:
                 old = json.loads(path.read_text())
