@@ -99,3 +99,5 @@ def test_recipe_survives_save_and_load(name, tmp_path):
             assert getattr(loaded, attr) == getattr(model, attr)
     if name == "rebrac":
         assert loaded.critic.q_net.layer_norm
+        assert (loaded.online_batch_size, loaded.online_lr_schedule(1.0)) == (256, 3e-4)
+        assert loaded.online_actor_bc_decay_steps == "budget" and loaded.normalize_observations
