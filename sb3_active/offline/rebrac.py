@@ -52,7 +52,10 @@ class ReBRAC(TD3BC):
       ``critic_learning_rate: 3e-4``, ``batch_size: 256``, ``expl_noise: 0.0``
       (``online_learning_rate=3e-4``, ``online_batch_size=256``, ``exploration_noise=0``);
       ``mixing_ratio: 0.5`` (our ``"mixed"`` default), ``min_decay_coef: 0.5``, and the decay
-      over the online budget (``online_actor_bc_decay_steps="budget"``, below).
+      over the online budget (``online_actor_bc_decay_steps="budget"``, below). CORL's finetune
+      runs (AntMaze, Adroit only: it has no locomotion finetune config) use that one lr / batch for
+      their offline phase too (AntMaze: critic lr 5e-5); the recipe keeps the offline phase of its
+      locomotion offline config above and switches to the finetune settings in ``learn()``.
 
     Online schedule (CORL's ``finetune/rebrac.py``; d3rlpy has none), applied in
     ``learn()`` only, never in ``pretrain()``: at the ``k``-th online gradient step the
