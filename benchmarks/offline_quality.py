@@ -216,7 +216,10 @@ def run_reference(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[
         "steps": args.steps,
         "episodes": args.episodes,
         "seed": args.seed,
-        "net_arch": parse_net_arch(args.net_arch),
+        # the reproduction script's encoders are 3 x 256 (_offline_d3rlpy_quality.reproduction_options)
+        "net_arch": [256, 256, 256]
+        if args.reference_settings == "reproduction"
+        else parse_net_arch(args.net_arch),
         "mean_return": final["mean_return"],
         "std_return": float(np.std(final["returns"])),
         "returns": final["returns"],
@@ -362,9 +365,12 @@ def build_table(runs: list[dict[str, Any]]) -> str:
 def write_table(notes: str = "") -> None:
     runs = [json.loads(p.read_text()) for p in sorted(RUNS.glob("*.json"))]
     table = build_table(runs)
+    md = RESULTS / "offline_quality.md"
+    if not notes and md.exists() and "\n## Notes\n\n" in md.read_text():  # keep the notes written before
+        notes = md.read_text().split("\n## Notes\n\n", 1)[1].rstrip("\n")
     if notes:
         table += "\n## Notes\n\n" + notes + "\n"
-    (RESULTS / "offline_quality.md").write_text(table)
+    md.write_text(table)
     (RESULTS / "offline_quality.json").write_text(json.dumps(runs, indent=1) + "\n")
 
 
