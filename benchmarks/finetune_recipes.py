@@ -346,6 +346,20 @@ def rebrac_paper_findings(runs: list[dict[str, Any]]) -> list[str]:
             f"± {r['std_return']:.0f} ({r['episodes']} episodes); curve {curve} (offline only: d3rlpy has no "
             "ReBRAC fine-tuning recipe)"
         )
+    if reference:
+        ref = reference[0]
+        older = {
+            round(json.loads(f.read_text())["dataset_mean_return"], 1)
+            for f in (RESULTS / "offline_quality_runs").glob(
+                f"{ref['dataset_id'].replace('/', '__')}__*.json"
+            )
+        } - {round(ref["dataset_mean_return"], 1)}
+        out.append(
+            f"- Dataset: `{ref['dataset_id']}` rebuilt on this machine for these runs (`benchmarks/make_datasets.sh` "
+            f"recipe): behaviour mean return {ref['dataset_mean_return']:.1f} over {ref['dataset_episodes']} episodes "
+            f"(dataset metadata); the earlier runs (offline_quality's other rows, this file's other curves) had a "
+            f"build with {', '.join(map(str, sorted(older))) or 'the same'}: compare these rows with each other."
+        )
     done_ours = {r["seed"] for r in ours if r.get("finished") and r["pretrain_steps"] == 20_000}
     done_ref = {(r["seed"], r["steps"]) for r in reference}
     missing = [STUDY_COMMAND.format(seed=s, more="") for s in STUDY_SEEDS if s not in done_ours]
