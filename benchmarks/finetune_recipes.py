@@ -346,6 +346,25 @@ def rebrac_paper_findings(runs: list[dict[str, Any]]) -> list[str]:
             f"± {r['std_return']:.0f} ({r['episodes']} episodes); curve {curve} (offline only: d3rlpy has no "
             "ReBRAC fine-tuning recipe)"
         )
+    for steps in sorted({r["pretrain_steps"] for r in ours} | {r["steps"] for r in reference}):
+        mine = [r for r in ours if r["pretrain_steps"] == steps]
+        theirs = [r["mean_return"] for r in reference if r["steps"] == steps]
+        done = [r["mean_returns"][-1] for r in mine if r.get("finished")]
+        parts = [f"- At {steps} pretraining steps"]
+        if mine:
+            parts.append(
+                f"ours pretrained {np.mean([r['mean_returns'][0] for r in mine]):.0f} (mean of {len(mine)} seed(s))"
+            )
+        if theirs:
+            parts.append(
+                f"d3rlpy's reproduction settings {np.mean(theirs):.0f} (mean of {len(theirs)} seed(s))"
+            )
+        if done:
+            parts.append(
+                f"ours after {mine[0]['online_steps']} online transitions {np.mean(done):.0f} "
+                f"(mean of {len(done)} finished seed(s))"
+            )
+        out.append(parts[0] + ": " + "; ".join(parts[1:]) + ".")
     if reference:
         ref = reference[0]
         older = {
@@ -373,7 +392,8 @@ def rebrac_paper_findings(runs: list[dict[str, Any]]) -> list[str]:
     if missing:
         out += [
             "",
-            "Not run (2 shared CPU cores; about 0.1-0.2 s per 3 x 256 step at batch 1024): "
+            "Not run (2 CPU cores shared with other jobs: about 0.1-0.2 s per 3 x 256 step at batch 1024, so the "
+            "study ran at 5 K pretraining steps; these commands complete it at the issue's 20 K / 100 K): "
             + "; ".join(f"`{c}`" for c in missing),
         ]
     return out
