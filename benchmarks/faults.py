@@ -365,7 +365,7 @@ BAD_VALUES = [
 def bad_values(work: Path) -> None:
     from sb3_active.errors import SB3ActiveError
     from sb3_active.experiments.config import load_config
-    from sb3_active.experiments.experiment import ensure_dataset, run_experiment
+    from sb3_active.experiments.stages import ensure_dataset, run_experiment
 
     for label, old, new in BAD_VALUES:
         folder = work / "bad" / f"{len(ROWS)}"

@@ -45,7 +45,7 @@ def tiny_experiment(tmp_path_factory):
     Returns ``(config, root)``; the seed folders are ``root / "tiny" / "seed_<s>"``.
     """
     from sb3_active.experiments.config import load_config
-    from sb3_active.experiments.experiment import run_experiment
+    from sb3_active.experiments.stages import run_experiment
 
     folder = tmp_path_factory.mktemp("experiment")
     path = folder / "tiny.yml"

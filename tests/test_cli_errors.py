@@ -72,7 +72,7 @@ def test_dataset_of_another_env(tmp_path: Path, capsys):
 
 def test_run_dir_of_another_config_is_refused(tmp_path: Path, capsys):
     from sb3_active.experiments.config import load_config
-    from sb3_active.experiments.experiment import prepare_run_dir, run_paths
+    from sb3_active.experiments.layout import prepare_run_dir, run_paths
 
     path = write_config(tmp_path, "test/pendulum/other-env-v0")
     config = load_config(path)
@@ -80,7 +80,7 @@ def test_run_dir_of_another_config_is_refused(tmp_path: Path, capsys):
     prepare_run_dir(config, paths, 0)
     path.write_text(path.read_text().replace("algo: td3bc", "algo: iql"))
     changed = load_config(path)
-    from sb3_active.experiments.experiment import ExperimentError
+    from sb3_active.errors import ExperimentError
 
     prepare_run_dir(changed, paths, 0)  # no candidate started: a fixed config is accepted (issue 13)
     paths.candidate_dir(changed.candidates[0].name).mkdir(parents=True)
@@ -104,7 +104,7 @@ def test_select_before_pretrain(tmp_path: Path, capsys):
 
 def test_train_recipe_trains_a_behaviour_policy_then_collects(tmp_path: Path):
     from sb3_active.experiments.config import load_config
-    from sb3_active.experiments.experiment import ensure_dataset
+    from sb3_active.experiments.stages import ensure_dataset
 
     collect = (
         "collect: {policy: train, n_steps: 150, action_noise: 0.1, "

@@ -10,17 +10,16 @@ import pytest
 
 from sb3_active.errors import ExperimentError
 from sb3_active.experiments.config import load_config
-from sb3_active.experiments.experiment import (
-    _selector_kwargs,
+from sb3_active.experiments.layout import prepare_run_dir, run_paths
+from sb3_active.experiments.stages import (
     ensure_dataset,
     load_pretrained,
     online_plan,
-    prepare_run_dir,
     pretrain_candidates,
     record_bank,
-    run_paths,
     select,
 )
+from sb3_active.experiments.stages.online import _selector_kwargs
 
 
 def test_stages_write_the_run_directory_layout(tiny_experiment):

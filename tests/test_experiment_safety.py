@@ -18,14 +18,10 @@ import pytest
 from helpers import TINY_EXPERIMENT, Planted
 
 from sb3_active.errors import ConfigError, ExperimentError
+from sb3_active.experiments.build import validate_candidates
 from sb3_active.experiments.config import load_config
-from sb3_active.experiments.experiment import (
-    ensure_dataset,
-    prepare_run_dir,
-    run_experiment,
-    run_paths,
-    validate_candidates,
-)
+from sb3_active.experiments.layout import prepare_run_dir, run_paths
+from sb3_active.experiments.stages import ensure_dataset, run_experiment
 from sb3_active.locking import RunDirLockedError
 
 
@@ -347,7 +343,7 @@ COLLECTOR = textwrap.dedent(
     """
     import os, sys, time
     import sb3_active.data as data
-    from sb3_active.experiments.experiment import ensure_dataset
+    from sb3_active.experiments.stages import ensure_dataset
     from sb3_active.experiments.config import load_config
 
     real = data.collect

@@ -18,13 +18,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_active.errors import ConfigError, ExperimentError
 from sb3_active.experiments.config import FRAME_STACK_CLASS, load_config
-from sb3_active.experiments.experiment import (
-    ensure_dataset,
-    pretrain_candidates,
-    record_bank,
-    run_paths,
-    select,
-)
+from sb3_active.experiments.layout import run_paths
+from sb3_active.experiments.stages import ensure_dataset, pretrain_candidates, record_bank, select
 from sb3_active.selection.bank import CurveBank
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "rl_zoo"
@@ -176,7 +171,7 @@ def wrapped_run(tmp_path_factory):
     config = load_config(experiment(folder, first=wrappers + "\n" + callback, second=wrappers))
     data = ensure_dataset(config, progress_bar=False)
     paths = run_paths(config, 0, folder / "runs")
-    from sb3_active.experiments.experiment import prepare_run_dir
+    from sb3_active.experiments.layout import prepare_run_dir
 
     prepare_run_dir(config, paths, 0, data)
     pretrain_candidates(config, 0, paths, workers=0, progress_bar=False)
@@ -241,7 +236,7 @@ def test_a_curve_bank_of_the_wrapped_experiment_replays_the_live_run(wrapped_run
 
 def test_turning_wrappers_on_in_a_pretrained_run_dir_is_refused_naming_the_key(wrapped_run):
     config, paths, _, _, _, _, _ = wrapped_run
-    from sb3_active.experiments.experiment import prepare_run_dir
+    from sb3_active.experiments.layout import prepare_run_dir
 
     folder = Path(config.path).parent
     (folder / "plain").mkdir(exist_ok=True)
@@ -252,7 +247,7 @@ def test_turning_wrappers_on_in_a_pretrained_run_dir_is_refused_naming_the_key(w
 
 def test_changing_a_candidates_callbacks_does_not_redo_pretraining(tmp_path: Path):
     """Callbacks run online only: a pretrained run dir is reused when only a candidate's callback changes."""
-    from sb3_active.experiments.experiment import prepare_run_dir
+    from sb3_active.experiments.layout import prepare_run_dir
 
     callback = (
         "callback:\n  - stable_baselines3.common.callbacks.CheckpointCallback:\n"

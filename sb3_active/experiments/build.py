@@ -1,17 +1,22 @@
 """Specs to SB3 objects: YAML-level hyperparameters resolved (``lin_`` schedules, action noise, replay buffer
-classes, ``policy_kwargs`` strings) and ``build_model``."""
+classes, ``policy_kwargs`` strings) and ``build_model``; the dry build of every candidate before anything is
+trained (``validate_candidates``)."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Any
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Any
 
+from sb3_active.errors import ConfigError
 from sb3_active.experiments.config.algorithms import _SPECIAL_HYPERPARAMS, algorithm_registry
 from sb3_active.experiments.config.pyexpr import parse_policy_kwargs
 from sb3_active.experiments.config.schema import CandidateSpec
-from sb3_active.experiments.config.validate import _LINEAR
+from sb3_active.experiments.config.validate import _LINEAR, device_problem
 
-__all__ = ["build_model", "resolve_hyperparams"]
+if TYPE_CHECKING:
+    from sb3_active.experiments.config import ExperimentConfig
+
+__all__ = ["build_model", "resolve_hyperparams", "validate_candidates"]
 
 
 def _resolve_replay_buffer_class(name: str) -> type:
@@ -89,3 +94,74 @@ def build_model(
     kwargs.setdefault("device", device)
     kwargs.setdefault("verbose", verbose)
     return cls(spec.policy, env, seed=seed, tensorboard_log=tensorboard_log, **kwargs)
+
+
+# ---------------------------------------------------------------------------- the dry build
+def validate_candidates(config: ExperimentConfig, data: Any) -> None:
+    """Build every candidate's model once, cheaply, before anything is trained, and refuse bad values.
+
+    Each candidate is built on the dataset's env on the CPU, takes one offline gradient step (a
+    wrong batch size or learning rate fails there, not in a worker after the others trained), and
+    passes the online stage's checks (``train_freq`` against ``train_steps``, offline data attached).
+    A failure names the candidate and, when removing one hyperparameter makes it build, that key.
+
+    :raises ConfigError: naming the config file, the candidate, the key and the cause
+    """
+    import warnings
+
+    from sb3_active.errors import LineageError
+    from sb3_active.offline import pretrain
+    from sb3_active.online.checks import check_model
+    from sb3_active.online.rng import isolated_rng
+
+    problem = device_problem(config.device)  # load_config checked it; a config built in Python is checked here
+    if problem is not None:
+        raise ConfigError(
+            f"{config.path}: key '{config.name}.device': {problem}. "
+            "Allowed: auto, cpu, cuda, cuda:<n> of a device this machine has, mps"
+        )
+    env = data.make_env(eval=False)
+
+    def attempt(candidate: CandidateSpec) -> None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model = build_model(candidate, env, seed=0, device="cpu")
+            pretrain(model, data, 1, progress_bar=False)  # attaches the data the online checks look for
+            check_model(model, candidate.name, config.train_steps, env)
+
+    try:
+        with isolated_rng():
+            for candidate in config.candidates:
+                try:
+                    attempt(candidate)
+                except Exception as exc:  # noqa: BLE001 - any failure here is a bad value of this candidate
+                    if isinstance(exc, LineageError):  # the online stage's checks name the key already
+                        raise ConfigError(
+                            f"{config.path}: candidate '{candidate.name}': {exc} Nothing was trained."
+                        ) from None
+                    key = _culprit_key(candidate, attempt)
+                    value = candidate.policy if key == "policy" else candidate.hyperparams.get(key)
+                    where = f"key '{key}' = {value!r}" if key else f"hyperparameters {candidate.hyperparams}"
+                    raise ConfigError(
+                        f"{config.path}: experiment '{config.name}', candidate '{candidate.name}' ({candidate.algo}), "
+                        f"{where}: the model cannot be built or trained ({type(exc).__name__}: {str(exc)[:300]}). "
+                        "Nothing was trained. Fix: correct that value."
+                    ) from None
+    finally:
+        env.close()
+
+
+def _culprit_key(candidate: CandidateSpec, attempt: Callable[[CandidateSpec], None]) -> str | None:
+    """The one hyperparameter (or ``policy``) without which ``candidate`` builds, if there is one."""
+    fields = candidate.to_dict()
+    trials = [(k, {**fields, "hyperparams": {n: v for n, v in candidate.hyperparams.items() if n != k}})
+              for k in candidate.hyperparams]
+    if candidate.policy != "MlpPolicy":
+        trials.append(("policy", {**fields, "policy": "MlpPolicy"}))
+    for key, trial in trials:
+        try:
+            attempt(CandidateSpec.from_dict(trial))
+        except Exception:  # noqa: BLE001, S112 - still failing: not this key
+            continue
+        return key
+    return None

@@ -248,7 +248,7 @@ def _load(args: argparse.Namespace):
 
 
 def _run(args: argparse.Namespace) -> int:
-    from sb3_active.experiments.experiment import run_experiment
+    from sb3_active.experiments.stages import run_experiment
 
     config = _load(args)
     run_experiment(
@@ -295,15 +295,9 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _bank(args: argparse.Namespace) -> int:
-    from sb3_active.experiments.experiment import (
-        ensure_dataset,
-        lock_seed_dir,
-        prepare_run_dir,
-        pretrain_candidates,
-        record_bank,
-        run_paths,
-        validate_candidates,
-    )
+    from sb3_active.experiments.build import validate_candidates
+    from sb3_active.experiments.layout import lock_seed_dir, prepare_run_dir, run_paths
+    from sb3_active.experiments.stages import ensure_dataset, pretrain_candidates, record_bank
 
     config = _load(args)
     seeds = args.seed or list(config.seeds)

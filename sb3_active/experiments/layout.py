@@ -12,8 +12,9 @@ One experiment seed ``s`` lives in its own run directory ``<root>/<name>/seed_<s
     bank/                    curve-bank recording: one JSON per lineage (resumable), bank.json
     report.md, *.png         the report (``sb3-active report``)
 
-The experiment stages (``sb3_active.experiments.experiment``) write it and the report
-(``sb3_active.experiments.report``) reads it, both through :class:`RunPaths`.
+The experiment stages (``sb3_active.experiments.stages``) write it and the report
+(``sb3_active.experiments.report``) reads it, both through :class:`RunPaths`. The run directory's
+identity is kept here too: ``experiment.json`` (:func:`prepare_run_dir`) and the seed folder's lock.
 """
 
 from __future__ import annotations
@@ -30,8 +31,12 @@ if TYPE_CHECKING:
     from sb3_active.experiments.config import ExperimentConfig
 
 __all__ = [
+    "ONLINE_KEYS",
+    "PRETRAIN_KEYS",
     "UNSMOOTHED_URL",
     "RunPaths",
+    "lock_seed_dir",
+    "prepare_run_dir",
     "read_candidate",
     "read_experiment",
     "read_online_settings",
@@ -44,6 +49,14 @@ __all__ = [
 #: the TensorBoard address that opens the custom-scalars tab without smoothing, so a late jump of a lineage's
 #: value stays on the chart (TensorBoard scales charts to the smoothed points; ``callbacks/tensorboard.py``)
 UNSMOOTHED_URL = "http://localhost:6006/#custom_scalars&_smoothingWeight=0"
+
+#: config keys that decide what pretraining produces (a run dir with other values is refused)
+PRETRAIN_KEYS = ("env_id", "dataset", "env_wrappers", "candidates", "device")
+#: config keys that decide the online stage (a finished stage with other values is refused)
+ONLINE_KEYS = (
+    "budget", "train_steps", "eval_steps", "eval_episodes", "rule", "rule_kwargs", "fixed_reset_seed", "pseudo_value",
+    "evaluate_pretrained",
+)
 
 
 @dataclass(frozen=True)
@@ -202,3 +215,103 @@ def read_online_state(paths: RunPaths) -> dict[str, Any] | None:
     if problem is not None:
         raise _refuse(paths.online_state, "the online stage's commit point", problem, fix)
     return state
+
+
+# ---------------------------------------------------------------------------- run-dir identity
+def lock_seed_dir(paths: RunPaths, what: str = "sb3-active") -> Any:
+    """Take the seed folder's exclusive lock (``sb3_active.locking``): one process per run directory.
+
+    Held while a command works on the folder (``with lock_seed_dir(paths): ...``); a second process fails at
+    once naming the holder's PID. The online stage's ``online/`` folder has its own lock (``ActiveO2O``'s).
+
+    :raises RunDirLockedError: another live process holds it
+    """
+    from sb3_active.locking import lock_run_dir
+
+    return lock_run_dir(paths.root, what)
+
+
+def _pretrain_view(spec: Any) -> Any:
+    """What of a candidate's spec decides its pretraining: all but its zoo ``callbacks`` (they run online only)."""
+    if not isinstance(spec, dict):
+        return spec
+    return {k: v for k, v in spec.items() if k != "callbacks"}
+
+
+def _started_candidates(config: ExperimentConfig, paths: RunPaths) -> list[str]:
+    """Candidates of ``config`` with files in the run dir (pretrained, or pretraining when a run stopped)."""
+    started = []
+    for candidate in config.candidates:
+        folder = paths.candidate_dir(candidate.name)
+        if folder.is_dir() and any(p.name in ("model.zip", "candidate.json") for p in folder.iterdir()):
+            started.append(candidate.name)
+    return started
+
+
+def prepare_run_dir(config: ExperimentConfig, paths: RunPaths, seed: int, data: Any = None) -> None:
+    """Create the run directory, or check that an existing one was made by the same config.
+
+    A config whose candidates changed is accepted as long as every changed candidate never started
+    (no files in ``candidates/<name>/``: e.g. a typo fixed after the run was refused) and env, dataset
+    and device are the same; with ``data``, the dataset's fingerprint (transitions, episodes, content
+    hash) is recorded on the first call and must match on every later one.
+
+    :raises ExperimentError: when the run dir holds candidates of another config, or another dataset
+    """
+    from sb3_active.online.fingerprints import dataset_fingerprint, fingerprint_differences
+    from sb3_active.storage import read_json_file
+
+    record = {
+        "version": 1,
+        "config_file": config.path,
+        "experiment": config.name,
+        "seed": int(seed),
+        "pretrain_fingerprint": config.fingerprint(PRETRAIN_KEYS),
+        "online_fingerprint": config.fingerprint(ONLINE_KEYS),
+        "config": config.to_dict(),
+        "dataset_fingerprint": None if data is None else dataset_fingerprint(data),
+    }
+    if paths.experiment_file.is_file():
+        old = read_json_file(
+            paths.experiment_file,
+            "the run directory's experiment record",
+            f"delete it to adopt the run dir for '{config.name}' again (its candidates are checked one by one).",
+            error=ExperimentError,
+        )
+        if not isinstance(old, dict):
+            old = {}
+        if old.get("pretrain_fingerprint") != record["pretrain_fingerprint"]:
+            before, now = old.get("config") or {}, record["config"]
+            shared = [k for k in ("env_id", "dataset", "env_wrappers", "device") if before.get(k) != now.get(k)]
+            old_specs = {c.get("name"): c for c in before.get("candidates") or [] if isinstance(c, dict)}
+            started = _started_candidates(config, paths)
+            changed = [
+                c.name for c in config.candidates
+                if c.name in started and _pretrain_view(old_specs.get(c.name)) != _pretrain_view(c.to_dict())
+            ]
+            online_started = (paths.online / "config.json").exists()
+            if (shared and started) or changed or online_started:
+                if shared and started:
+                    what = f"key(s) {', '.join(shared)}"
+                elif changed:
+                    what = f"candidate(s) {', '.join(changed)}"
+                else:
+                    what = "its candidates (its online stage has started with the old ones)"
+                raise ExperimentError(
+                    f"Run directory {paths.root} was made by another config: {what} differ from '{config.name}' "
+                    f"in {config.path}, and already pretrained there. Fix: restore them, use another --run-dir "
+                    "or experiment name, or delete that directory."
+                )
+        saved_data = old.get("dataset_fingerprint")
+        if data is not None and saved_data:
+            diff = fingerprint_differences(saved_data, record["dataset_fingerprint"])
+            if diff:
+                raise ExperimentError(
+                    f"Run directory {paths.root} was started on another dataset under the id '{config.dataset.id}' "
+                    f"({diff}): its candidates and online stage would mix two datasets. Fix: restore that dataset, "
+                    "or use another --run-dir (or delete that directory)."
+                )
+        if data is None:
+            record["dataset_fingerprint"] = saved_data
+    paths.root.mkdir(parents=True, exist_ok=True)
+    write_json(paths.experiment_file, record)

@@ -1,0 +1,218 @@
+"""The curve-bank stage: every pretrained candidate fine-tuned alone for the N iterations the live run
+spends, one job per lineage (resumable: a lineage's record is committed as its job returns), then
+``bank.json``."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from sb3_active.experiments.config import CandidateSpec, ExperimentConfig, algorithm_registry, build_callbacks
+from sb3_active.experiments.layout import RunPaths, write_json
+from sb3_active.experiments.parallel import Job
+from sb3_active.experiments.stages.dataset import _dataset_ref, _load_job_data
+from sb3_active.experiments.stages.online import load_pretrained, online_plan
+from sb3_active.experiments.stages.progress import _progress_callback, _run_jobs_with_bar, _say
+
+__all__ = ["record_bank", "record_lineage_job"]
+
+
+def record_lineage_job(
+    spec: dict[str, Any],
+    index: int,
+    model_path: str,
+    config: dict[str, Any],
+    seed: int,
+    n_iterations: int,
+    out_path: str,
+    tensorboard_log: str | None = None,
+    true_eval_episodes: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
+    """Job: fine-tune one pretrained candidate alone for ``n_iterations`` and record its values.
+
+    :return: ``{"name", "index", "values": [v_0..v_N], ...}`` also written to ``out_path``
+    """
+    from sb3_active.callbacks.user import copy_for_lineage
+    from sb3_active.offline import set_offline_data
+    from sb3_active.online.envs import dataset_env_factories
+    from sb3_active.online.lineage import safe_dirname
+    from sb3_active.online.recording import record_lineage
+
+    candidate = CandidateSpec.from_dict(spec)
+    data = _load_job_data(config["dataset"]["id"], config.get("env_wrappers"))
+    cls = algorithm_registry()[candidate.algo]
+    env = data.make_env(eval=False, fixed_reset_seed=config["fixed_reset_seed"])
+    model = cls.load(model_path, env=env, device=config["device"])
+    set_offline_data(model, data)
+    callback = _progress_callback(progress, n_iterations * config["train_steps"])
+    # the candidate's zoo callbacks, one fresh set for its lineage, as live; save paths under
+    # <path>/bank/<lineage>, so a curve bank never overwrites the live run's files (<path>/<lineage>)
+    where = os.path.join("bank", safe_dirname(index, candidate.name))
+    callbacks = [copy_for_lineage(c, where) for c in build_callbacks(candidate)]
+    train_env, eval_env = dataset_env_factories(data, config["fixed_reset_seed"])
+    start = time.perf_counter()
+    result = record_lineage(
+        model,
+        env=train_env,
+        eval_env=eval_env,
+        n_iterations=n_iterations,
+        train_steps=config["train_steps"],
+        eval_steps=config["eval_steps"],
+        eval_episodes=config["eval_episodes"],
+        fixed_reset_seed=config["fixed_reset_seed"],
+        seed=seed,
+        lineage_index=index,
+        name=candidate.name,
+        tensorboard_log=tensorboard_log,
+        callbacks=[*callbacks, *(() if callback is None else (callback,))],
+        true_eval_episodes=true_eval_episodes,
+    )
+    record = {
+        "name": candidate.name,
+        "index": index,
+        "seed": seed,
+        "n_iterations": n_iterations,
+        "true_eval_episodes": true_eval_episodes,
+        "seconds": time.perf_counter() - start,
+        "values": [float(x) for x in result.values],
+        "true_values": None if result.true_values is None else [float(x) for x in result.true_values],
+    }
+    write_json(Path(out_path), record)
+    return record
+
+
+def record_bank(
+    config: ExperimentConfig,
+    seed: int,
+    paths: RunPaths,
+    data: Any,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    n_iterations: int | None = None,
+    true_eval_episodes: int | None = None,
+    progress_bar: bool = True,
+) -> Path:
+    """Record a curve bank: every candidate fine-tuned alone for N iterations (resumable, parallel).
+
+    :param true_eval_episodes: also record, for every policy, a more accurate value over this many
+        episodes (the bank's ``true_values``, used for scoring; the stochastic-start evaluation mode). These
+        evaluations are not charged to any budget.
+
+    :return: path of ``bank.json``
+    """
+    from sb3_active.selection.bank import CurveBank
+
+    plan = online_plan(config, data)
+    eval_cost = plan.eval_cost
+    n = plan.n_iterations if n_iterations is None else int(n_iterations)
+    load_pretrained(config, paths, data, names=[])  # checks every candidate is pretrained
+    records: list[dict[str, Any] | None] = [None] * len(config.candidates)
+    jobs: list[Job] = []
+    index_of_job: list[int] = []
+    for i, candidate in enumerate(config.candidates):
+        out = paths.bank / f"lineage_{i:03d}.json"
+        if out.is_file():
+            from sb3_active.errors import RunDirError
+            from sb3_active.storage import read_json_file
+
+            try:  # a record that does not read back (a kill, a full disk, an edit) is recorded again
+                rec = read_json_file(out, f"curve-bank record of lineage '{candidate.name}'", keys=("values",))
+                if not isinstance(rec["values"], list) or not all(isinstance(v, int | float) for v in rec["values"]):
+                    raise RunDirError(f"'{out}' holds non-numeric values")
+            except RunDirError as exc:
+                _say(f"{exc} It is recorded again.")
+                rec = {}
+            same = (rec.get("name"), rec.get("n_iterations"), rec.get("seed"), rec.get("true_eval_episodes"))
+            if same == (candidate.name, n, seed, true_eval_episodes):
+                records[i] = rec
+                continue
+        jobs.append(
+            Job(
+                name=f"record {candidate.name}",
+                function=record_lineage_job,
+                kwargs={
+                    "spec": candidate.to_dict(),
+                    "index": i,
+                    "model_path": str(paths.model_path(candidate.name).resolve()),
+                    "config": {**config.to_dict(), "dataset": {**config.dataset.to_dict(), "id": _dataset_ref(config)}},
+                    "seed": int(seed),
+                    "n_iterations": n,
+                    "out_path": str(out.resolve()),
+                    "tensorboard_log": str((paths.tensorboard / "bank").resolve()),
+                    "true_eval_episodes": true_eval_episodes,
+                },
+            )
+        )
+        index_of_job.append(i)
+    _say(f"Recording {len(jobs)} of {len(config.candidates)} lineages for {n} iterations on backend '{backend}'")
+    if jobs:
+
+        def finished(j: int, rec: dict[str, Any]) -> str:
+            records[index_of_job[j]] = rec
+            return rec["name"]
+
+        _run_jobs_with_bar(
+            jobs,
+            total=len(jobs) * n * config.train_steps,
+            desc=f"curve bank, {len(jobs)} lineages",
+            progress_bar=progress_bar,
+            backend=backend,
+            workers=workers,
+            address=address,
+            on_result=finished,
+        )
+    assert all(r is not None for r in records)
+    pseudo_value = config.pseudo_value
+    if pseudo_value is None:  # measured exactly as the live ActiveO2O run measures it, once per run dir
+        pseudo_value = _bank_pseudo_value(config, int(seed), paths, data)
+    has_true = all(r.get("true_values") is not None for r in records)  # type: ignore[union-attr]
+    bank = CurveBank(
+        values=[r["values"] for r in records],  # type: ignore[index]
+        true_values=[r["true_values"] for r in records] if has_true else None,  # type: ignore[index]
+        names=config.candidate_names,
+        configs=[c.to_dict() for c in config.candidates],
+        train_steps=config.train_steps,
+        eval_steps=eval_cost,  # what the live run plans per evaluation, so replay budgets as it does
+        pseudo_value=pseudo_value,
+        env_id=config.env_id,
+        dataset_id=config.dataset.id,
+        seeds=[int(seed)] * len(config.candidates),
+        metadata={
+            "experiment": config.name,
+            "config_file": config.path,
+            "seed": int(seed),
+            **({} if config.eval_episodes is None else {"eval_episodes": config.eval_episodes}),
+            # the live run evaluated every π⁰ first: replay it with replay(..., evaluate_pretrained=True)
+            **({"evaluate_pretrained": True} if config.evaluate_pretrained else {}),
+        },
+    )
+    bank.save(str(paths.bank_file))
+    return paths.bank_file
+
+
+def _bank_pseudo_value(config: ExperimentConfig, seed: int, paths: RunPaths, data: Any) -> float:
+    """v_R for a curve bank: the online stage's measurement if it made one, else measured once and kept
+    in ``bank/pseudo_value.json`` (its transitions are outside the budget, as the live run's)."""
+    from sb3_active.errors import RunDirError
+    from sb3_active.online.envs import dataset_env_factories
+    from sb3_active.online.evaluation import pseudo_value_record
+    from sb3_active.storage import read_json_file
+
+    for path in (paths.online / "pseudo_value.json", paths.bank / "pseudo_value.json"):
+        if not path.is_file():
+            continue
+        try:  # an unreadable record is measured again (outside the budget)
+            record = read_json_file(path, "the measured v_R", numbers=("value",))
+        except RunDirError as exc:
+            _say(f"{exc} v_R is measured again.")
+            continue
+        if isinstance(record, dict) and record.get("episodes") == 10 and record.get("seed") == seed:
+            return float(record["value"])
+    record = pseudo_value_record(dataset_env_factories(data, config.fixed_reset_seed)[1], 10, seed)
+    write_json(paths.bank / "pseudo_value.json", {**record, "charged_to_budget": False})
+    return float(record["value"])

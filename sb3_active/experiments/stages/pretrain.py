@@ -1,0 +1,183 @@
+"""The pretraining stage: every candidate pretrained offline in its own job (local processes or Ray), each
+committed (``candidate.json``) as its job returns; a candidate already pretrained is skipped."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+from sb3_active.errors import ExperimentError
+from sb3_active.experiments.build import build_model
+from sb3_active.experiments.config import CandidateSpec, ExperimentConfig
+from sb3_active.experiments.layout import RunPaths, _pretrain_view, read_candidate, write_json
+from sb3_active.experiments.parallel import Job
+from sb3_active.experiments.stages.dataset import _dataset_ref, _load_job_data
+from sb3_active.experiments.stages.online import online_plan
+from sb3_active.experiments.stages.progress import _progress_callback, _run_jobs_with_bar, _say
+
+__all__ = ["pretrain_candidate", "pretrain_candidates"]
+
+
+def pretrain_candidate(
+    spec: dict[str, Any],
+    dataset_id: str,
+    seed: int,
+    model_path: str,
+    tensorboard_log: str | None,
+    device: str = "auto",
+    progress: Callable[[int], None] | None = None,
+    fine_tune_horizon: int = 0,
+    env_wrappers: Any = (),
+) -> dict[str, Any]:
+    """Job: build candidate ``spec`` on the dataset's env, pretrain it offline, save it atomically.
+
+    Runs in a worker process (local or Ray); the result depends only on the arguments.
+
+    :param spec: ``CandidateSpec.to_dict()``
+    :param model_path: where the pretrained model is saved (``.zip``)
+    :param progress: called with the number of gradient steps done since the last call
+    :param fine_tune_horizon: ``N · train_steps``, the most fine-tuning the online budget can give the
+        lineage: a learning-rate schedule (``lin_...``) then spans the lineage's whole life, pretraining
+        steps + this (``sb3_active.callbacks.schedule``), and the online stage continues it
+    :param env_wrappers: the experiment's env wrappers (``ExperimentConfig.to_dict()["env_wrappers"]``)
+    :return: summary ``{"name", "algo", "seed", "pretrain_steps", "seconds", "model_path"}``
+    """
+    from sb3_active.offline import pretrain
+    from sb3_active.storage import atomic_write
+
+    candidate = CandidateSpec.from_dict(spec)
+    data = _load_job_data(dataset_id, env_wrappers)
+    env = data.make_env(eval=False)
+    model = build_model(candidate, env, seed=seed, tensorboard_log=tensorboard_log, device=device)
+    start = time.perf_counter()
+    callback = _progress_callback(progress, candidate.pretrain_steps)
+    scheduled = any(callable(getattr(model, key, None)) for key in _LEARNING_RATE_KEYS)
+    schedule_steps = candidate.pretrain_steps + int(fine_tune_horizon) if scheduled else None
+    pretrain(model, data, candidate.pretrain_steps, callback=callback, progress_bar=False,
+             schedule_steps=schedule_steps)
+    seconds = time.perf_counter() - start
+    # saved without its absolute tensorboard_log (SB3 keeps it in the zip): the online stage and the curve
+    # bank point each model's logger at the run dir's own tb/ folder, wherever the run dir is then
+    model.tensorboard_log = None
+    path = atomic_write(model_path, model.save)
+    env.close()
+    return {
+        "name": candidate.name,
+        "algo": candidate.algo,
+        "seed": seed,
+        "pretrain_steps": candidate.pretrain_steps,
+        "seconds": seconds,
+        "model_path": str(path),
+    }
+
+
+# hyperparameters that may hold an SB3 schedule (a callable of the remaining progress)
+_LEARNING_RATE_KEYS = ("learning_rate", "actor_learning_rate", "temperature_learning_rate", "alpha_learning_rate")
+
+
+def _pretrained(paths: RunPaths, name: str) -> bool:
+    """Whether candidate ``name`` finished pretraining: a valid ``model.zip`` and its ``candidate.json``.
+
+    ``candidate.json`` is written by the driver only after the job returned (and the model was
+    renamed into place), so a model.zip without it, or files that do not read back, are the partial
+    output of a killed run: the candidate is pretrained again (its files are replaced atomically).
+    """
+    from sb3_active.errors import RunDirError
+    from sb3_active.online.rundir import SB3_ZIP
+    from sb3_active.storage import check_zip_file, read_json_file
+
+    model, info = paths.model_path(name), paths.candidate_file(name)
+    if not (model.is_file() and info.is_file()):
+        return False
+    try:
+        check_zip_file(model, f"pretrained model of candidate '{name}'", require=SB3_ZIP)
+        record = read_json_file(info, f"record of candidate '{name}'")
+        if not isinstance(record, dict) or "spec" not in record or "summary" not in record:
+            raise RunDirError(f"'{info}' is not a candidate record")
+    except RunDirError as exc:
+        _say(f"Candidate '{name}': {exc} It is pretrained again.")
+        return False
+    return True
+
+
+def pretrain_candidates(
+    config: ExperimentConfig,
+    seed: int,
+    paths: RunPaths,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    progress_bar: bool = True,
+    data: Any = None,
+) -> list[dict[str, Any]]:
+    """Pretrain every candidate not yet pretrained in ``paths``, in parallel jobs.
+
+    :param data: the experiment's data as :func:`ensure_dataset` returns it (wrapped), to plan the online
+        stage's N with; ``None``: loaded (and wrapped) here when a candidate needs pretraining
+    :return: one summary per candidate (config order), ``"skipped": True`` for those already done
+    """
+    summaries: list[dict[str, Any] | None] = [None] * len(config.candidates)
+    jobs: list[Job] = []
+    index_of_job: list[int] = []
+    fine_tune_horizon: int | None = None  # N · train_steps, planned once for the jobs that need it
+    for i, candidate in enumerate(config.candidates):
+        info_path = paths.candidate_file(candidate.name)
+        if _pretrained(paths, candidate.name):
+            info = read_candidate(paths, candidate.name)
+            if _pretrain_view(info.get("spec")) != _pretrain_view(candidate.to_dict()):
+                raise ExperimentError(
+                    f"{info_path} was pretrained with another spec than candidate '{candidate.name}' of "
+                    f"{config.path}. Fix: use another --run-dir or delete {paths.candidate_dir(candidate.name)}."
+                )
+            summaries[i] = {**info["summary"], "skipped": True}
+            continue
+        if fine_tune_horizon is None:
+            if data is None:
+                data = _load_job_data(_dataset_ref(config), config.env_wrappers)
+            fine_tune_horizon = online_plan(config, data).n_iterations * config.train_steps
+        jobs.append(
+            Job(
+                name=f"pretrain {candidate.name}",
+                function=pretrain_candidate,
+                kwargs={
+                    "spec": candidate.to_dict(),
+                    "dataset_id": _dataset_ref(config),
+                    "seed": config.candidate_seed(seed, i),
+                    "model_path": str(paths.model_path(candidate.name).resolve()),
+                    "tensorboard_log": str((paths.tensorboard / "pretrain" / candidate.name).resolve()),
+                    "device": config.device,
+                    "fine_tune_horizon": fine_tune_horizon,
+                    "env_wrappers": [dict(w) for w in config.env_wrappers],
+                },
+            )
+        )
+        index_of_job.append(i)
+    done = len(config.candidates) - len(jobs)
+    _say(
+        f"Pretraining {len(jobs)} of {len(config.candidates)} candidates"
+        + (f" ({done} already pretrained in {paths.candidates})" if done else "")
+        + (f" on backend '{backend}'" if jobs else "")
+    )
+    if jobs:
+
+        def finished(j: int, summary: dict[str, Any]) -> str:
+            i = index_of_job[j]
+            candidate = config.candidates[i]
+            # relative to the seed folder, as every path a run dir stores (a moved run dir stays whole)
+            summary = {**summary, "model_path": paths.model_path(candidate.name).relative_to(paths.root).as_posix()}
+            write_json(paths.candidate_file(candidate.name), {"spec": candidate.to_dict(), "summary": summary})
+            summaries[i] = {**summary, "skipped": False}
+            return candidate.name
+
+        _run_jobs_with_bar(
+            jobs,
+            total=sum(config.candidates[i].pretrain_steps for i in index_of_job),
+            desc=f"pretraining {len(jobs)} candidates",
+            progress_bar=progress_bar,
+            backend=backend,
+            workers=workers,
+            address=address,
+            on_result=finished,
+        )
+    return [s for s in summaries if s is not None]
