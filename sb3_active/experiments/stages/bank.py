@@ -14,8 +14,9 @@ from sb3_active.experiments.config import CandidateSpec, ExperimentConfig, algor
 from sb3_active.experiments.layout import RunPaths, write_json
 from sb3_active.experiments.parallel import Job
 from sb3_active.experiments.stages.dataset import _dataset_ref, _load_job_data
+from sb3_active.experiments.stages.jobs import run_stage_jobs
 from sb3_active.experiments.stages.online import load_pretrained, online_plan
-from sb3_active.experiments.stages.progress import _progress_callback, _run_jobs_with_bar, _say
+from sb3_active.experiments.stages.progress import _progress_callback, _say
 
 __all__ = ["record_bank", "record_lineage_job"]
 
@@ -111,61 +112,63 @@ def record_bank(
     eval_cost = plan.eval_cost
     n = plan.n_iterations if n_iterations is None else int(n_iterations)
     load_pretrained(config, paths, data, names=[])  # checks every candidate is pretrained
-    records: list[dict[str, Any] | None] = [None] * len(config.candidates)
-    jobs: list[Job] = []
-    index_of_job: list[int] = []
-    for i, candidate in enumerate(config.candidates):
-        out = paths.bank / f"lineage_{i:03d}.json"
-        if out.is_file():
-            from sb3_active.errors import RunDirError
-            from sb3_active.storage import read_json_file
 
-            try:  # a record that does not read back (a kill, a full disk, an edit) is recorded again
-                rec = read_json_file(out, f"curve-bank record of lineage '{candidate.name}'", keys=("values",))
-                if not isinstance(rec["values"], list) or not all(isinstance(v, int | float) for v in rec["values"]):
-                    raise RunDirError(f"'{out}' holds non-numeric values")
-            except RunDirError as exc:
-                _say(f"{exc} It is recorded again.")
-                rec = {}
-            same = (rec.get("name"), rec.get("n_iterations"), rec.get("seed"), rec.get("true_eval_episodes"))
-            if same == (candidate.name, n, seed, true_eval_episodes):
-                records[i] = rec
-                continue
-        jobs.append(
-            Job(
-                name=f"record {candidate.name}",
-                function=record_lineage_job,
-                kwargs={
-                    "spec": candidate.to_dict(),
-                    "index": i,
-                    "model_path": str(paths.model_path(candidate.name).resolve()),
-                    "config": {**config.to_dict(), "dataset": {**config.dataset.to_dict(), "id": _dataset_ref(config)}},
-                    "seed": int(seed),
-                    "n_iterations": n,
-                    "out_path": str(out.resolve()),
-                    "tensorboard_log": str((paths.tensorboard / "bank").resolve()),
-                    "true_eval_episodes": true_eval_episodes,
-                },
-            )
+    def out_path(i: int) -> Path:
+        return paths.bank / f"lineage_{i:03d}.json"
+
+    def finished(i: int) -> dict[str, Any] | None:
+        candidate, out = config.candidates[i], out_path(i)
+        if not out.is_file():
+            return None
+        from sb3_active.errors import RunDirError
+        from sb3_active.storage import read_json_file
+
+        try:  # a record that does not read back (a kill, a full disk, an edit) is recorded again
+            rec = read_json_file(out, f"curve-bank record of lineage '{candidate.name}'", keys=("values",))
+            if not isinstance(rec["values"], list) or not all(isinstance(v, int | float) for v in rec["values"]):
+                raise RunDirError(f"'{out}' holds non-numeric values")
+        except RunDirError as exc:
+            _say(f"{exc} It is recorded again.")
+            rec = {}
+        same = (rec.get("name"), rec.get("n_iterations"), rec.get("seed"), rec.get("true_eval_episodes"))
+        return rec if same == (candidate.name, n, seed, true_eval_episodes) else None
+
+    def make_job(i: int) -> tuple[Job, int]:
+        candidate = config.candidates[i]
+        job = Job(
+            name=f"record {candidate.name}",
+            function=record_lineage_job,
+            kwargs={
+                "spec": candidate.to_dict(),
+                "index": i,
+                "model_path": str(paths.model_path(candidate.name).resolve()),
+                "config": {**config.to_dict(), "dataset": {**config.dataset.to_dict(), "id": _dataset_ref(config)}},
+                "seed": int(seed),
+                "n_iterations": n,
+                "out_path": str(out_path(i).resolve()),
+                "tensorboard_log": str((paths.tensorboard / "bank").resolve()),
+                "true_eval_episodes": true_eval_episodes,
+            },
         )
-        index_of_job.append(i)
-    _say(f"Recording {len(jobs)} of {len(config.candidates)} lineages for {n} iterations on backend '{backend}'")
-    if jobs:
+        return job, n * config.train_steps
 
-        def finished(j: int, rec: dict[str, Any]) -> str:
-            records[index_of_job[j]] = rec
-            return rec["name"]
+    def commit(i: int, rec: dict[str, Any]) -> tuple[dict[str, Any], str]:
+        return rec, rec["name"]  # the job wrote its record (out_path) itself, atomically
 
-        _run_jobs_with_bar(
-            jobs,
-            total=len(jobs) * n * config.train_steps,
-            desc=f"curve bank, {len(jobs)} lineages",
-            progress_bar=progress_bar,
-            backend=backend,
-            workers=workers,
-            address=address,
-            on_result=finished,
-        )
+    records = run_stage_jobs(
+        len(config.candidates),
+        finished=finished,
+        make_job=make_job,
+        commit=commit,
+        announce=lambda n_jobs: _say(
+            f"Recording {n_jobs} of {len(config.candidates)} lineages for {n} iterations on backend '{backend}'"
+        ),
+        desc=lambda n_jobs: f"curve bank, {n_jobs} lineages",
+        progress_bar=progress_bar,
+        backend=backend,
+        workers=workers,
+        address=address,
+    )
     assert all(r is not None for r in records)
     pseudo_value = config.pseudo_value
     if pseudo_value is None:  # measured exactly as the live ActiveO2O run measures it, once per run dir

@@ -13,8 +13,9 @@ from sb3_active.experiments.config import CandidateSpec, ExperimentConfig
 from sb3_active.experiments.layout import RunPaths, _pretrain_view, read_candidate, write_json
 from sb3_active.experiments.parallel import Job
 from sb3_active.experiments.stages.dataset import _dataset_ref, _load_job_data
+from sb3_active.experiments.stages.jobs import run_stage_jobs
 from sb3_active.experiments.stages.online import online_plan
-from sb3_active.experiments.stages.progress import _progress_callback, _run_jobs_with_bar, _say
+from sb3_active.experiments.stages.progress import _progress_callback, _say
 
 __all__ = ["pretrain_candidate", "pretrain_candidates"]
 
@@ -117,67 +118,69 @@ def pretrain_candidates(
         stage's N with; ``None``: loaded (and wrapped) here when a candidate needs pretraining
     :return: one summary per candidate (config order), ``"skipped": True`` for those already done
     """
-    summaries: list[dict[str, Any] | None] = [None] * len(config.candidates)
-    jobs: list[Job] = []
-    index_of_job: list[int] = []
     fine_tune_horizon: int | None = None  # N · train_steps, planned once for the jobs that need it
-    for i, candidate in enumerate(config.candidates):
+
+    def finished(i: int) -> dict[str, Any] | None:
+        candidate = config.candidates[i]
         info_path = paths.candidate_file(candidate.name)
-        if _pretrained(paths, candidate.name):
-            info = read_candidate(paths, candidate.name)
-            if _pretrain_view(info.get("spec")) != _pretrain_view(candidate.to_dict()):
-                raise ExperimentError(
-                    f"{info_path} was pretrained with another spec than candidate '{candidate.name}' of "
-                    f"{config.path}. Fix: use another --run-dir or delete {paths.candidate_dir(candidate.name)}."
-                )
-            summaries[i] = {**info["summary"], "skipped": True}
-            continue
+        if not _pretrained(paths, candidate.name):
+            return None
+        info = read_candidate(paths, candidate.name)
+        if _pretrain_view(info.get("spec")) != _pretrain_view(candidate.to_dict()):
+            raise ExperimentError(
+                f"{info_path} was pretrained with another spec than candidate '{candidate.name}' of "
+                f"{config.path}. Fix: use another --run-dir or delete {paths.candidate_dir(candidate.name)}."
+            )
+        return {**info["summary"], "skipped": True}
+
+    def make_job(i: int) -> tuple[Job, int]:
+        nonlocal data, fine_tune_horizon
+        candidate = config.candidates[i]
         if fine_tune_horizon is None:
             if data is None:
                 data = _load_job_data(_dataset_ref(config), config.env_wrappers)
             fine_tune_horizon = online_plan(config, data).n_iterations * config.train_steps
-        jobs.append(
-            Job(
-                name=f"pretrain {candidate.name}",
-                function=pretrain_candidate,
-                kwargs={
-                    "spec": candidate.to_dict(),
-                    "dataset_id": _dataset_ref(config),
-                    "seed": config.candidate_seed(seed, i),
-                    "model_path": str(paths.model_path(candidate.name).resolve()),
-                    "tensorboard_log": str((paths.tensorboard / "pretrain" / candidate.name).resolve()),
-                    "device": config.device,
-                    "fine_tune_horizon": fine_tune_horizon,
-                    "env_wrappers": [dict(w) for w in config.env_wrappers],
-                },
-            )
+        job = Job(
+            name=f"pretrain {candidate.name}",
+            function=pretrain_candidate,
+            kwargs={
+                "spec": candidate.to_dict(),
+                "dataset_id": _dataset_ref(config),
+                "seed": config.candidate_seed(seed, i),
+                "model_path": str(paths.model_path(candidate.name).resolve()),
+                "tensorboard_log": str((paths.tensorboard / "pretrain" / candidate.name).resolve()),
+                "device": config.device,
+                "fine_tune_horizon": fine_tune_horizon,
+                "env_wrappers": [dict(w) for w in config.env_wrappers],
+            },
         )
-        index_of_job.append(i)
-    done = len(config.candidates) - len(jobs)
-    _say(
-        f"Pretraining {len(jobs)} of {len(config.candidates)} candidates"
-        + (f" ({done} already pretrained in {paths.candidates})" if done else "")
-        + (f" on backend '{backend}'" if jobs else "")
+        return job, candidate.pretrain_steps
+
+    def commit(i: int, summary: dict[str, Any]) -> tuple[dict[str, Any], str]:
+        candidate = config.candidates[i]
+        # relative to the seed folder, as every path a run dir stores (a moved run dir stays whole)
+        summary = {**summary, "model_path": paths.model_path(candidate.name).relative_to(paths.root).as_posix()}
+        write_json(paths.candidate_file(candidate.name), {"spec": candidate.to_dict(), "summary": summary})
+        return {**summary, "skipped": False}, candidate.name
+
+    def announce(n_jobs: int) -> None:
+        done = len(config.candidates) - n_jobs
+        _say(
+            f"Pretraining {n_jobs} of {len(config.candidates)} candidates"
+            + (f" ({done} already pretrained in {paths.candidates})" if done else "")
+            + (f" on backend '{backend}'" if n_jobs else "")
+        )
+
+    summaries = run_stage_jobs(
+        len(config.candidates),
+        finished=finished,
+        make_job=make_job,
+        commit=commit,
+        announce=announce,
+        desc=lambda n_jobs: f"pretraining {n_jobs} candidates",
+        progress_bar=progress_bar,
+        backend=backend,
+        workers=workers,
+        address=address,
     )
-    if jobs:
-
-        def finished(j: int, summary: dict[str, Any]) -> str:
-            i = index_of_job[j]
-            candidate = config.candidates[i]
-            # relative to the seed folder, as every path a run dir stores (a moved run dir stays whole)
-            summary = {**summary, "model_path": paths.model_path(candidate.name).relative_to(paths.root).as_posix()}
-            write_json(paths.candidate_file(candidate.name), {"spec": candidate.to_dict(), "summary": summary})
-            summaries[i] = {**summary, "skipped": False}
-            return candidate.name
-
-        _run_jobs_with_bar(
-            jobs,
-            total=sum(config.candidates[i].pretrain_steps for i in index_of_job),
-            desc=f"pretraining {len(jobs)} candidates",
-            progress_bar=progress_bar,
-            backend=backend,
-            workers=workers,
-            address=address,
-            on_result=finished,
-        )
     return [s for s in summaries if s is not None]

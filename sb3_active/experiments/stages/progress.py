@@ -1,13 +1,11 @@
-"""What the stages tell the user: one-line messages on stderr, and one progress bar over parallel jobs
-(the jobs report their steps through an SB3 callback)."""
+"""What the stages tell the user: one-line messages on stderr, and progress bars (a job reports its steps
+through an SB3 callback; ``stages.jobs`` turns them into one bar)."""
 
 from __future__ import annotations
 
 import sys
 from collections.abc import Callable
 from typing import Any
-
-from sb3_active.experiments.parallel import Job, run_jobs
 
 
 def _say(message: str) -> None:
@@ -45,40 +43,3 @@ def _progress(total: int, desc: str, unit: str, enabled: bool):
     from sb3_active.progress import progress_bar
 
     return progress_bar(total, desc, unit, enabled=enabled, file=sys.stderr)
-
-
-def _run_jobs_with_bar(
-    jobs: list[Job],
-    *,
-    total: int,
-    desc: str,
-    progress_bar: bool,
-    backend: str,
-    workers: int | None,
-    address: str | None,
-    on_result: Callable[[int, dict[str, Any]], str],
-) -> None:
-    """Run ``jobs`` (``run_jobs``) under one progress bar of ``total`` steps.
-
-    ``on_result(j, result)`` stores job ``j``'s result and returns the name the bar shows as the last one done.
-    """
-    bar = _progress(total, desc, "step", progress_bar)
-    n_done = 0
-
-    def finished(j: int, result: dict[str, Any]) -> None:
-        nonlocal n_done
-        name = on_result(j, result)
-        n_done += 1
-        bar.set_postfix_str(f"{n_done}/{len(jobs)} done, last {name} {result['seconds']:.0f}s")
-
-    try:
-        run_jobs(
-            jobs,
-            backend=backend,
-            workers=workers,
-            address=address,
-            on_result=finished,
-            on_progress=(lambda _j, n: bar.update(n)) if progress_bar else None,
-        )
-    finally:
-        bar.close()
