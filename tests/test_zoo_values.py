@@ -74,6 +74,12 @@ YAML_CASES = [
     ("window: 3", "window: .nan", "exp.rule_kwargs"),
     ("seeds: [0]", "seeds: [0]\n  device: cuda:7", "exp.device"),
     ("seeds: [0]", "seeds: [0]\n  device: gpu", "exp.device"),
+    # gradient_steps: .nan was accepted, the others a TypeError traceback after an env step (benchmarks/faults.py)
+    ("batch_size: 16", "batch_size: 16, gradient_steps: .nan", "candidates[0].hyperparams.gradient_steps"),
+    ("batch_size: 16", "batch_size: 16, gradient_steps: .inf", "candidates[0].hyperparams.gradient_steps"),
+    ("batch_size: 16", "batch_size: 16, gradient_steps: 1.5", "candidates[0].hyperparams.gradient_steps"),
+    ("batch_size: 16", "batch_size: 16, gradient_steps: abc", "candidates[0].hyperparams.gradient_steps"),
+    ("batch_size: 16", "batch_size: 16, gradient_steps: -2", "candidates[0].hyperparams.gradient_steps"),
 ]
 
 
@@ -91,6 +97,26 @@ def test_bad_yaml_values_are_refused_at_load_time_and_nothing_is_trained(tmp_pat
     assert code == 2 and "Traceback" not in err and key in err
     assert len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "runs").exists()  # no dataset collected, nothing pretrained
+
+
+def test_a_model_that_cannot_be_built_is_one_line_naming_the_key(tmp_path, capsys):
+    """torch's error for a batch of 2**64 rows carries C++ frames on further lines: the message keeps the first."""
+    path = tmp_path / "exp.yml"
+    path.write_text(BASE.replace("values-never-collected-v0", "values-built-v0").replace(
+        "batch_size: 16", "batch_size: 18446744073709551616"))
+    code = main(["run", str(path), "--run-dir", str(tmp_path / "runs"), "--no-progress", "--workers", "0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    errors = [line for line in err if "error:" in line]
+    assert code == 2 and len(errors) == 1 and "key 'batch_size'" in errors[0], err
+    assert errors[0] == err[-1] and "Nothing was trained" in err[-1], err
+    assert not any((tmp_path / "runs").rglob("model.zip"))
+
+
+def test_gradient_steps_of_sb3_are_accepted(tmp_path):
+    path = tmp_path / "exp.yml"
+    for value in (-1, 0, 4):
+        path.write_text(BASE.replace("batch_size: 16", f"batch_size: 16, gradient_steps: {value}"))
+        assert load_config(path).candidates[0].hyperparams["gradient_steps"] == value
 
 
 def test_the_base_config_and_its_limits_are_accepted(tmp_path):

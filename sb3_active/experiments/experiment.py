@@ -215,9 +215,10 @@ def validate_candidates(config: ExperimentConfig, data: Any) -> None:
                     key = _culprit_key(candidate, attempt)
                     value = candidate.policy if key == "policy" else candidate.hyperparams.get(key)
                     where = f"key '{key}' = {value!r}" if key else f"hyperparameters {candidate.hyperparams}"
+                    cause = (str(exc).strip().splitlines() or [""])[0]  # torch appends C++ frames on more lines
                     raise ConfigError(
                         f"{config.path}: experiment '{config.name}', candidate '{candidate.name}' ({candidate.algo}), "
-                        f"{where}: the model cannot be built or trained ({type(exc).__name__}: {str(exc)[:300]}). "
+                        f"{where}: the model cannot be built or trained ({type(exc).__name__}: {cause[:300]}). "
                         "Nothing was trained. Fix: correct that value."
                     ) from None
     finally:

@@ -922,6 +922,7 @@ _VALUE_RANGES: dict[str, tuple[str, float | None, float | None, bool, bool, tupl
     "buffer_size": ("integer", 1, None, True, False, ()),
     "learning_starts": ("integer", 0, None, True, False, ()),
     "policy_delay": ("integer", 1, None, True, False, ()),
+    "gradient_steps": ("integer", -1, None, True, False, ()),  # SB3: -1 = as many as the env steps collected
     "target_update_interval": ("integer", 1, None, True, False, ()),
     "target_policy_noise": ("number", 0.0, None, True, False, ()),
     "target_noise_clip": ("number", 0.0, None, True, False, ()),
