@@ -151,6 +151,11 @@ CLI_CASES = [
     (["replay", "BANK"], "BANK", "garbled"),
     (["replay", "BANK"], "BANK", "partial"),
     (["replay", "BANK"], "BANK", "values"),
+    # found by benchmarks/faults.py: a binary config and a garbage checkpoint were tracebacks, a YAML error 3 lines
+    (["run", "BANK"], "BANK", "garbled"),
+    (["run", "BANK"], "not valid YAML", "unclosed"),
+    (["collect", "Pendulum-v1", "--steps", "10", "--dataset-id", "test/values/garbage-policy-v0", "--policy", "BANK"],
+     "BANK", "garbled"),
 ]
 
 
@@ -163,6 +168,8 @@ def test_bad_command_lines_are_one_line_exit_2_and_nothing_is_done(tmp_path, cap
     bank_path = tmp_path / "bank.json"
     if bank == "garbled":
         bank_path.write_bytes(b"\xff\xfe{\x00garbage")
+    elif bank == "unclosed":
+        bank_path.write_text("exp: [\n")
     elif bank == "partial":
         bank_path.write_text(json.dumps(_bank_like(tmp_path)))
     elif bank == "values":

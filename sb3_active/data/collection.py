@@ -94,6 +94,10 @@ def make_behavior_policy(
                 f"Behaviour policy '{policy}' is neither 'random', a callable, nor an existing file. "
                 "Fix: pass 'random' or the path of an SB3 checkpoint (.zip)."
             )
+        from sb3_active.storage import check_zip_file
+
+        check_zip_file(path, "behaviour policy checkpoint", "pass the path of an SB3 checkpoint (.zip) or 'random'.",
+                       error=DatasetError, require=("data",))
         algo = _sb3_algorithm_for(path)
         model = algo.load(path, device="cpu")
         model.set_random_seed(seed)

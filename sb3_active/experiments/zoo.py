@@ -1315,8 +1315,10 @@ def _read_yaml(path: str) -> Mapping[str, Any]:
     try:
         with open(path) as f:
             raw = yaml.load(f, Loader=_ZooLoader)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    except yaml.YAMLError as exc:  # one line: the parser's message and its line/column marks
+        raise ConfigError(f"{path}: not valid YAML: {' '.join(str(exc).split())}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text (UTF-8) YAML file ({exc}). Fix: pass the experiment's .yml file") from None
     if not isinstance(raw, Mapping) or not raw:
         raise ConfigError(f"{path}: must map experiment names to their settings (rl-zoo style), got {raw!r}")
     return raw
