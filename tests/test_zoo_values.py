@@ -224,6 +224,12 @@ CONSTRUCTOR_CASES = [
     ({"log_interval": None}, LineageError, "log_interval"),
     ({"run_dir": "FILE"}, RunDirError, "FILE"),
     ({"run_dir": "FILE/sub"}, RunDirError, "FILE"),
+    # found by benchmarks/faults.py: the selection core's plain ValueError came through
+    ({"rule": "nosuch"}, LineageError, "nosuch"),
+    ({"rule": None}, LineageError, "rule"),
+    ({"rule": "active", "window": 0}, LineageError, "window"),
+    ({"rule": "active", "window": "x"}, LineageError, "window"),
+    ({"rule": "fta", "rule_kwargs": {"nosuch": 1}}, LineageError, "nosuch"),
 ]
 
 

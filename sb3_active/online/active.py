@@ -34,7 +34,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_active.callbacks.selection import SelectionCallback
 from sb3_active.callbacks.tensorboard import LineageTensorBoardCallback
-from sb3_active.errors import LineageError, RunDirError
+from sb3_active.errors import LineageError, RunDirError, SB3ActiveError
 from sb3_active.locking import lock_run_dir
 from sb3_active.numbers import is_finite_number, is_whole_number
 from sb3_active.online.checks import (
@@ -78,7 +78,13 @@ def _build_rule(
     params = dict(rule_kwargs or {})
     if window is not None:
         params["window"] = window
-    return make_rule(rule, **params)  # the selection core builds and checks it (an instance: no params)
+    try:  # the selection core builds and checks it (an instance: no params)
+        return make_rule(rule, **params)
+    except SB3ActiveError:
+        raise
+    except (TypeError, ValueError) as exc:  # the pure-numpy core raises builtin errors
+        raise LineageError(f"rule={rule!r} with {params or 'no parameters'}: {exc} Fix: pass a valid rule name "
+                           "and its parameters (sb3_active.selection.rules.RULES).") from None
 
 
 def _stored_path(path: str | os.PathLike | None, run_dir: Path) -> str | None:
