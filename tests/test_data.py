@@ -21,6 +21,7 @@ from sb3_active.data import (
     DatasetError,
     OfflineData,
     collect,
+    dataset_exists,
     fill_replay_buffer,
     load_dataset,
     make_env,
@@ -443,3 +444,49 @@ def test_a_failed_download_is_one_dataset_error_naming_the_dataset(tmp_path, mon
     with pytest.raises(DatasetError, match=r"'mujoco/hopper/medium-v0' could not be downloaded \(ConnectError: .*Fix: "
                                            r"check the network"):
         load_dataset("mujoco/hopper/medium-v0", download=True)
+
+
+# found by benchmarks/faults.py: plain ValueError/TypeError, a NameNotFound traceback, or nan accepted
+BAD_COLLECT = [
+    ({"env_id": "NoSuchEnv-v0"}, "NoSuchEnv-v0"),
+    ({"n_steps": -5}, "n_steps"),
+    ({"n_steps": float("nan")}, "n_steps"),
+    ({"n_steps": 10.5}, "n_steps"),
+    ({"action_noise": float("nan")}, "action_noise"),
+    ({"action_noise": -1.0}, "action_noise"),
+    ({"action_noise": "x"}, "action_noise"),
+    ({"seed": "x"}, "seed"),
+    ({"seed": 2**32}, "seed"),
+    ({"ref_episodes": 0}, "ref_episodes"),
+    ({"max_episode_steps": 0}, "max_episode_steps"),
+    ({"dataset_id": None}, "dataset_id"),
+]
+
+
+@pytest.mark.parametrize(("kwargs", "names"), BAD_COLLECT, ids=[repr(k)[:40] for k, _ in BAD_COLLECT])
+def test_bad_collect_arguments_are_one_dataset_error_before_any_step(kwargs, names, monkeypatch):
+    from gymnasium.envs.classic_control.pendulum import PendulumEnv
+
+    from sb3_active.errors import SB3ActiveError
+
+    def no_step(self, action):
+        raise AssertionError("an env step was taken before the arguments were checked")
+
+    monkeypatch.setattr(PendulumEnv, "step", no_step)
+    settings = {"env_id": "Pendulum-v1", "n_steps": 10, "dataset_id": "test/pendulum/bad-collect-v0", **kwargs}
+    with pytest.raises(DatasetError, match=names) as info:
+        collect(**settings)
+    assert isinstance(info.value, SB3ActiveError)
+    assert not dataset_exists("test/pendulum/bad-collect-v0")
+
+
+@pytest.mark.parametrize("n_episodes", [0, float("nan"), "ten"])
+def test_a_bad_episode_count_of_random_policy_value_is_a_dataset_error(n_episodes):
+    with pytest.raises(DatasetError, match="n_episodes"):
+        random_policy_value("Pendulum-v1", n_episodes=n_episodes)
+
+
+@pytest.mark.parametrize("given", [5, None, 1.5])
+def test_load_dataset_of_something_that_is_not_an_id_is_a_dataset_error(given):
+    with pytest.raises(DatasetError, match="load_dataset takes"):
+        load_dataset(given)

@@ -260,14 +260,22 @@ def collect(
     from sb3_active.data.reference import random_policy_value
     from sb3_active.progress import progress_bar as make_progress_bar
 
+    from sb3_active.numbers import is_finite_number, is_whole_number
+
     if dataset_id is None:
-        raise ValueError("collect needs a dataset_id, e.g. 'sb3active/hopper/medium-v0'")
-    if n_steps < 1:
-        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+        raise DatasetError("collect needs a dataset_id, e.g. 'sb3active/hopper/medium-v0'")
+    for label, value, low, high in (("n_steps", n_steps, 1, None), ("ref_episodes", ref_episodes, 1, None),
+                                    ("seed", seed, 0, 2**32 - 1), ("max_episode_steps", max_episode_steps, 1, None)):
+        if value is None and label == "max_episode_steps":
+            continue
+        if not is_whole_number(value) or value < low or (high is not None and value > high):
+            bound = f" and <= {high} (numpy's seeds)" if high is not None else ""
+            raise DatasetError(f"collect: {label} must be an integer >= {low}{bound}, got {value!r}. Nothing was collected.")
+    if not is_finite_number(action_noise) or action_noise < 0:
+        raise DatasetError(f"collect: action_noise must be a finite number >= 0, got {action_noise!r}. "
+                           "Nothing was collected.")
     if ref_max_score is not None and expert_policy is not None:
-        raise ValueError("pass ref_max_score or expert_policy, not both (Minari takes one of them)")
-    if ref_episodes < 1:
-        raise ValueError(f"ref_episodes must be >= 1, got {ref_episodes}")
+        raise DatasetError("pass ref_max_score or expert_policy, not both (Minari takes one of them)")
     try:
         minari.dataset.minari_dataset.parse_dataset_id(dataset_id)
     except Exception as exc:
@@ -288,7 +296,11 @@ def collect(
 
     _register_robotics()
     make_kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
-    env = gym.make(env_id, **make_kwargs)
+    try:
+        env = gym.make(env_id, **make_kwargs)
+    except gym.error.Error as exc:
+        raise DatasetError(f"collect: cannot make env {env_id!r} ({exc}). Fix: pass a registered Gymnasium env id, "
+                           "e.g. 'Hopper-v5'.") from None
     if not isinstance(env.action_space, spaces.Box):
         raise DatasetError(f"Env '{env_id}' has a non-continuous action space {env.action_space}.")
     # the random policy's value on the env the dataset is evaluated on (its time limit included)

@@ -179,6 +179,11 @@ def load_dataset(dataset_id_or_path: str | os.PathLike, download: bool = False) 
         actions outside the action space, observation shape not matching the env,
         missing storage backend — each message names the dataset and the fix
     """
+    if not isinstance(dataset_id_or_path, (str, os.PathLike)):
+        raise DatasetError(
+            f"load_dataset takes a Minari dataset id or a dataset folder, got {type(dataset_id_or_path).__name__} "
+            f"{dataset_id_or_path!r}. Fix: pass e.g. 'sb3active/hopper/medium-v0'."
+        )
     dataset, data_path = _open_minari(dataset_id_or_path, download)
     metadata_file = Path(data_path) / "metadata.json"
     key = (str(data_path), metadata_file.stat().st_mtime_ns if metadata_file.exists() else 0)

@@ -63,8 +63,11 @@ def random_policy_value(env: EnvLike, n_episodes: int = 10, seed: int = 0, cache
     :param seed: seed of the first reset and of the action sampler
     :return: v_R in the env's reward units (undiscounted episode return)
     """
-    if n_episodes < 1:
-        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    from sb3_active.data.errors import DatasetError
+    from sb3_active.numbers import is_whole_number
+
+    if not is_whole_number(n_episodes) or n_episodes < 1:
+        raise DatasetError(f"random_policy_value: n_episodes must be an integer >= 1, got {n_episodes!r}.")
     key = None
     if isinstance(env, (str, EnvSpec)) and cache:
         spec = gym.spec(env) if isinstance(env, str) else env
