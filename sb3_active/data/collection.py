@@ -258,9 +258,8 @@ def collect(
     from minari import create_dataset_from_buffers as _create
 
     from sb3_active.data.reference import random_policy_value
-    from sb3_active.progress import progress_bar as make_progress_bar
-
     from sb3_active.numbers import is_finite_number, is_whole_number
+    from sb3_active.progress import progress_bar as make_progress_bar
 
     if dataset_id is None:
         raise DatasetError("collect needs a dataset_id, e.g. 'sb3active/hopper/medium-v0'")
