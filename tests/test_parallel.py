@@ -41,6 +41,12 @@ def fail(message: str) -> None:
     raise ValueError(message)
 
 
+def disk_full(folder: str) -> None:
+    from sb3_active.storage import disk_full_error
+
+    raise disk_full_error(Path(folder) / "model.zip")
+
+
 def jobs(seeds):
     return [Job(name=f"net {s}", function=train_tiny_net, kwargs={"seed": s}) for s in seeds]
 
@@ -72,6 +78,18 @@ def test_job_failure_names_the_job():
         run_jobs(bad, backend="local", workers=1)
     with pytest.raises(JobError, match="the broken one"):
         run_jobs(bad, workers=0)
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_a_clear_error_of_a_job_stays_one_line_without_the_worker_traceback(tmp_path, workers):
+    """A full disk while a candidate is saved was the error's line plus a worker traceback (benchmarks/faults.py)."""
+    bad = [Job(name="pretrain x", function=disk_full, kwargs={"folder": str(tmp_path)})]
+    with pytest.raises(JobError, match=r"job 'pretrain x' failed: DiskFullError: no space left") as info:
+        run_jobs(bad, backend="local", workers=workers)
+    assert "Traceback" not in str(info.value) and len(str(info.value).splitlines()) == 1, str(info.value)
+    with pytest.raises(JobError, match="the broken one") as info:  # other exceptions keep the worker's traceback
+        run_jobs([Job(name="the broken one", function=fail, kwargs={"message": "boom"})], workers=workers)
+    assert "worker traceback" in str(info.value)
 
 
 def test_bad_arguments():

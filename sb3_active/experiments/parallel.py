@@ -177,6 +177,8 @@ def _run_job(
     torch.set_num_threads(threads)
     try:
         return function(**kwargs)
+    except SB3ActiveError as exc:  # a clear error a user can cause (a full disk, a bad value): its one line
+        raise JobError(f"{type(exc).__name__}: {exc}") from None
     except Exception as exc:  # noqa: BLE001 - re-raised with the worker's traceback
         # keep the worker's traceback: exceptions cross process boundaries without it
         raise JobError(f"{type(exc).__name__}: {exc}\n--- worker traceback ---\n{traceback.format_exc()}") from None
