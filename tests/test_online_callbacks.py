@@ -27,7 +27,7 @@ from sb3_active import ActiveO2O
 from sb3_active.callbacks import SelectionCallback
 from sb3_active.callbacks.schedule import life_progress_remaining
 from sb3_active.data import OfflineData
-from sb3_active.errors import CallbackError, LineageError
+from sb3_active.errors import CallbackError, LineageError, SB3ActiveError
 from sb3_active.offline import pretrain
 
 TRAIN, EVAL = 40, 50
@@ -536,7 +536,13 @@ def test_tensorboard_catches_up_a_record_committed_before_a_kill(tmp_path):
     # a corrupt count is one error naming the file and the fix
     (tmp_path / "tb_late" / "manager" / "records_written.json").write_text('{"records": "many"}')
     again = ActiveO2O.load(tmp_path / "cut" / "run", env=pendulum, tensorboard_log=tmp_path / "tb_late")
-    with pytest.raises(ValueError, match=r"records_written\.json.*corrupt.*Fix: delete it"):
+    with pytest.raises(SB3ActiveError, match=r"records_written\.json.*corrupt.*Fix: delete it"):
+        again.learn(budget)
+    again.close()
+    # garbled bytes too (a plain ValueError traceback on the command line: benchmarks/faults.py)
+    (tmp_path / "tb_late" / "manager" / "records_written.json").write_bytes(b"\x00\xff garbage")
+    again = ActiveO2O.load(tmp_path / "cut" / "run", env=pendulum, tensorboard_log=tmp_path / "tb_late")
+    with pytest.raises(SB3ActiveError, match=r"records_written\.json.*cannot be read as JSON.*Fix: delete it"):
         again.learn(budget)
     again.close()
 

@@ -66,6 +66,7 @@ import warnings
 from typing import Any
 
 from sb3_active.callbacks.selection import SelectionCallback, SelectionRun
+from sb3_active.errors import RunDirError
 from sb3_active.storage import atomic_write_json, read_json_file
 
 __all__ = ["LAYOUT_CATEGORY", "LineageTensorBoardCallback", "selection_layout"]
@@ -230,9 +231,9 @@ class LineageTensorBoardCallback(SelectionCallback):
         if not os.path.exists(path):
             return None
         fix = "delete it to have the whole history written again, or point tensorboard_log at a new folder."
-        saved = read_json_file(path, "the count of TensorBoard records written", fix, error=ValueError)
+        saved = read_json_file(path, "the count of TensorBoard records written", fix, error=RunDirError)
         if not isinstance(saved, dict) or not isinstance(saved.get("records"), int) or saved["records"] < 0:
-            raise ValueError(f"'{path}' (the count of TensorBoard records written) is corrupt: {saved!r}. Fix: {fix}")
+            raise RunDirError(f"'{path}' (the count of TensorBoard records written) is corrupt: {saved!r}. Fix: {fix}")
         return saved["records"]
 
     def _catch_up(self, run: SelectionRun) -> None:
