@@ -230,6 +230,15 @@ CONSTRUCTOR_CASES = [
     ({"rule": "active", "window": 0}, LineageError, "window"),
     ({"rule": "active", "window": "x"}, LineageError, "window"),
     ({"rule": "fta", "rule_kwargs": {"nosuch": 1}}, LineageError, "nosuch"),
+    ({"rule_kwargs": "x"}, LineageError, "rule_kwargs"),
+    ({"fixed_reset_seed": -1}, LineageError, "fixed_reset_seed"),  # was gymnasium's error after 100 env steps
+    ({"fixed_reset_seed": "x"}, LineageError, "fixed_reset_seed"),
+    ({"fixed_reset_seed": math.nan}, LineageError, "fixed_reset_seed"),
+    ({"fixed_reset_seed": 2**32}, LineageError, "fixed_reset_seed"),
+    ({"run_dir": 5}, LineageError, "run_dir"),
+    ({"tensorboard_log": 5}, LineageError, "tensorboard_log"),
+    ({"tensorboard_log": "FILE"}, RunDirError, "tensorboard_log"),
+    ({"env": "NoSuchEnv-v0"}, LineageError, "NoSuchEnv"),
 ]
 
 
@@ -237,7 +246,8 @@ CONSTRUCTOR_CASES = [
 def test_bad_constructor_arguments_are_refused_naming_them(tmp_path, kwargs, error, names):
     existing = tmp_path / "a_file"
     existing.write_text("not a folder")
-    kwargs = {k: (v.replace("FILE", str(existing)) if k == "run_dir" else v) for k, v in kwargs.items()}
+    kwargs = {k: (v.replace("FILE", str(existing)) if k in ("run_dir", "tensorboard_log") and isinstance(v, str)
+                  else v) for k, v in kwargs.items()}
     settings = {"env": _pendulum, "train_steps": 50, "eval_steps": 50, "run_dir": tmp_path / "run",
                 "pseudo_value": -1000.0, **kwargs}
     with pytest.raises(error) as info:

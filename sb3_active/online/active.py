@@ -75,6 +75,8 @@ EnvLike = str | EnvSpec | EnvFactory
 def _build_rule(
     rule: str | SelectionRule, window: int | None, rule_kwargs: Mapping[str, Any] | None
 ) -> SelectionRule:
+    if rule_kwargs is not None and not isinstance(rule_kwargs, Mapping):
+        raise LineageError(f"rule_kwargs must be a mapping of the rule's parameters, got {rule_kwargs!r}.")
     params = dict(rule_kwargs or {})
     if window is not None:
         params["window"] = window
@@ -124,6 +126,26 @@ def _check_arguments(
             f"pseudo_value (v_R, the random policy's value) must be a finite number, or None to measure it; got "
             f"{pseudo_value!r}."
         )
+
+
+def _check_places(fixed_reset_seed: Any, run_dir: Any, tensorboard_log: Any) -> None:
+    """Refuse a bad ``fixed_reset_seed`` (an integer in [0, 2**32 - 1], as the YAML key, or None), a ``run_dir`` /
+    ``tensorboard_log`` that is not a path, and a ``tensorboard_log`` that is a file, before anything is built."""
+    from sb3_active.locking import directory_problem
+
+    if fixed_reset_seed is not None and (
+        not is_whole_number(fixed_reset_seed) or not 0 <= fixed_reset_seed <= 2**32 - 1
+    ):
+        raise LineageError(
+            f"fixed_reset_seed must be an integer in [0, 2**32 - 1] (the eval env's reset seed), or None for "
+            f"stochastic starts; got {fixed_reset_seed!r}."
+        )
+    for label, value in (("run_dir", run_dir), ("tensorboard_log", tensorboard_log)):
+        if value is not None and not isinstance(value, (str, os.PathLike)):
+            raise LineageError(f"{label} must be a folder path (str or os.PathLike) or None, got {value!r}.")
+    problem = None if tensorboard_log is None else directory_problem(tensorboard_log)
+    if problem is not None:
+        raise RunDirError(f"tensorboard_log: {problem}. Fix: pass a folder (or None).")
 
 
 def _spec_json(env: Any) -> str | None:
@@ -239,6 +261,7 @@ class ActiveO2O:
     ) -> None:
         names, items = lineage_names(models)
         _check_arguments(train_steps, seed, pseudo_value, pseudo_value_episodes, journal_every, log_interval)
+        _check_places(fixed_reset_seed, run_dir, tensorboard_log)
         train_steps = int(train_steps)
         selection_rule = _build_rule(rule, window, rule_kwargs)
         if evaluate_pretrained and not selection_rule.fine_tunes:

@@ -139,7 +139,13 @@ def resolve_env_factories(
 
 def make_checked_env(factory: EnvFactory, what: str = "env") -> gym.Env:
     """``factory()``, refused with a clear error unless it is one plain ``gym.Env`` (``what``: its name in messages)."""
-    made = factory()
+    try:
+        made = factory()
+    except gym.error.Error as exc:  # an unknown id, a missing dependency: Gymnasium's own errors
+        raise LineageError(
+            f"the {what} cannot be made ({type(exc).__name__}: {exc}). Fix: pass a registered env id (e.g. "
+            "'Pendulum-v1') or a factory that builds one."
+        ) from None
     if isinstance(made, VecEnv):
         n = made.num_envs
         made.close()
