@@ -1,16 +1,34 @@
-"""Fault injection: every fault and bad input the run-dir safety suite injects, with its outcome (issue 13).
+"""Fault injection: every fault and bad input the safety suite injects, with its outcome (issues 13 and 21).
 
-Writes ``benchmarks/results/faults.md`` and ``faults.json``: one row per injected fault (kills at each
-stage, concurrent starts, corrupt and missing files, planted pickles, bad config values) and the
-figures *kills survived*, *inputs tried* and *transitions unaccounted for* (must be 0).
+Writes ``benchmarks/results/faults.md`` and ``faults.json``: one row per injected fault and the figures
+*kills survived*, *bad inputs per class and surface*, *tracebacks*, *payloads executed* and *transitions
+unaccounted for* (must be 0). The parts (``faults.py [PART ...]``, all by default):
 
-Transitions are counted independently of the library: every env step of every process goes
-through a counting wrapper that writes its own per-process tally to disk, so after a kill and a
-resume ``unaccounted = real env steps - ledger.spent`` (the ledger may over-count by the journal
+* ``kills``: SIGKILL / Ctrl-C of an ``ActiveO2O`` process at each stage, then resume; a second process on a
+  live run dir; a stale lock;
+* ``inputs``: >= 150 bad inputs generated from tables (key x bad value: nan, inf, -1, 1e400, 2**64, strings,
+  lists, mappings, bools, null; unknown and missing keys; whole bad files) over three surfaces: YAML files
+  through ``sb3-active run``, command-line mistakes, Python API calls. Each outcome is classified from
+  outside the library: *clear-before-spend*, *late*, *traceback*, *accepted* (each accepted row says why
+  that is right), *unclear* (an error that does not name the key, or spans several lines), *hung*;
+* ``corrupt``: damaged files of an ``ActiveO2O`` run dir (``ActiveO2O.load``), and every file of a finished
+  ``sb3-active run`` seed folder truncated / garbage / empty / deleted, then ``report``, ``select``, ``run``;
+* ``pickles``: planted pickles (``env_factories.pkl``, a declared env naming other code, a seed folder's zips)
+  and ``state.json`` edits that point resume at one (``buffer_mode: pickle``, model / best paths outside their
+  folder, a lineage dirname ``../..``): a marker file shows whether a payload ran;
+* ``disk``: ENOSPC after a byte budget while the dataset is collected and while the run dir is written
+  (pretraining, online stage), then the same command with space freed;
+* ``concurrency``: two ``sb3-active run`` on one fresh run dir, and two experiments sharing one missing dataset;
+* ``experiment``: a second ``sb3-active run`` on a seed folder in use, kills during pretraining (2 workers)
+  and the online stage.
+
+Transitions are counted independently of the library: every env step of every process goes through a
+counting wrapper (or a patched ``PendulumEnv.step``) that writes its own per-process tally to disk, so after a
+kill and a resume ``unaccounted = real env steps - ledger.spent`` (the ledger may over-count by the journal
 rounding: an interrupted iteration is charged up to ``journal_every`` more than it took, never less).
 
-Tiny configs (Pendulum, 8-unit networks, budgets of a few hundred transitions): a few minutes on
-one core. Run with ``nice .venv/bin/python benchmarks/faults.py``.
+Tiny configs (Pendulum, 8-unit networks, budgets of a few hundred transitions). Run with
+``nice .venv/bin/python benchmarks/faults.py``.
 """
 
 from __future__ import annotations
@@ -539,6 +557,9 @@ YAML_KEYS: list[tuple[str, str, tuple[str, ...], dict[str, str]]] = [
      {"-1": "SB3's meaning: as many gradient steps as env steps"}),
     ("candidates.0.pretrain_steps", "pretrain_steps", ("nan", "-1", "string", "1e400"), {}),
 ]
+#: (key path, bad value) -> the word the message names instead of the key: a train_steps / eval_steps /
+#: eval_episodes of 2**64 is a valid integer that no budget pays for, so the budget check names ``budget``
+NAMED_BY = {(key, "2**64"): "budget" for key in ("train_steps", "eval_steps", "eval_episodes")}
 #: (label, what to do to the base experiment, the word the message must name, expected "refuse"/"accept")
 YAML_EDITS: list[tuple[str, Any, str, str]] = [
     ("hyperparams.noise_std: .nan with noise_type normal",
@@ -678,7 +699,7 @@ def yaml_cases() -> list[dict[str, Any]]:
     for path, name, values, valid in YAML_KEYS:
         for value in values:
             key = path.replace(".0.", "[0].").replace("seeds.0", "seeds[0]")
-            add(f"{key}: {TOKENS[value]}", _yaml({path: TOKENS[value]}), name,
+            add(f"{key}: {TOKENS[value]}", _yaml({path: TOKENS[value]}), NAMED_BY.get((path, value), name),
                 "accept" if value in valid else "refuse", valid.get(value, ""))
     for label, edits, name, expected in YAML_EDITS:
         add(label, _yaml(edits), name, expected, "a valid value" if expected == "accept" else "")
@@ -746,7 +767,7 @@ CLI_CASES: list[tuple[str, str, str]] = [
      "{garbage}"), "garbage.bin"),
     ("collect --seed abc", "collect Pendulum-v1 --steps 10 --dataset-id faults/x/c07-v0 --seed abc", "--seed"),
     ("collect --ref-max-score nan", "collect Pendulum-v1 --steps 10 --dataset-id faults/x/c08-v0 --ref-max-score nan",
-     "--ref-max-score"),
+     "ref_max_score"),
     ("collect --max-episode-steps 0", ("collect Pendulum-v1 --steps 10 --dataset-id faults/x/c09-v0 "
      "--max-episode-steps 0"), "--max-episode-steps"),
     ("collect --dataset-id with no version", "collect Pendulum-v1 --steps 10 --dataset-id faults-noversion",
@@ -776,6 +797,9 @@ API_KWARGS: list[tuple[str, tuple[str, ...], dict[str, str]]] = [
     ("callbacks", ("[object()]", "['x']"), {}),
     ("rule_kwargs", ("{'nosuch': 1}", "'x'"), {}),
 ]
+#: (argument, value) -> the words the message names instead of the argument
+API_WORDS = {("train_steps", "2**64"): "budget", ("run_dir", "FILE"): "run directory",
+             ("rule_kwargs", "{'nosuch': 1}"): "nosuch"}
 API_CALLS: list[tuple[str, str, str, str, str]] = [
     ("learn(None)", ("s = ActiveO2O(models(), env=pendulum, rule='fta', train_steps=100, eval_steps=50, run_dir=RUN, "
      "pseudo_value=-1200.0)\ns.learn(None)"), "budget", "refuse", ""),
@@ -856,7 +880,8 @@ def api_cases() -> list[dict[str, Any]]:
             kwargs = {**_BASE_KW, **({"rule": "'active'"} if name == "window" else {}), name: value}
             code = f"s = ActiveO2O(models(), env=pendulum, {', '.join(f'{k}={v}' for k, v in kwargs.items())})\n"
             code += "s.learn(600)"
-            cases.append({"surface": "API", "label": f"ActiveO2O({kw})", "code": code, "names": [name],
+            word = API_WORDS.get((name, value), name)
+            cases.append({"surface": "API", "label": f"ActiveO2O({kw})", "code": code, "names": [word],
                           "expected": "accept" if value in valid else "refuse", "why": valid.get(value, "")})
     for label, code, name, expected, why in API_CALLS:
         cases.append({"surface": "API", "label": label, "code": code, "names": [name], "expected": expected,
