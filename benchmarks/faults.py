@@ -239,6 +239,7 @@ def _read(path: Path) -> Any:
 def _record(kind: str, fault: str, where: str, expected: str, ok: bool, outcome: str, **extra: Any) -> None:
     for folder in WORK:
         outcome = outcome.replace(folder, "<work>")
+    outcome = outcome.replace(str(ROOT), "<repo>")  # no path of this machine in the committed results
     outcome = " ".join(outcome.split())
     ROWS.append({"kind": kind, "fault": fault, "where": where, "expected": expected, "ok": bool(ok),
                  "outcome": outcome[:700], **extra})
