@@ -1046,7 +1046,7 @@ def corrupt_run_dir(work: Path) -> None:
             shutil.copytree(root, folder / "runs")
             target = folder / "runs" / "tiny" / "seed_0" / rel
             apply(target)
-            variants.append((rel, damage, folder))
+            variants.append((rel, damage, folder, target.read_bytes() if target.exists() else None))
             seed_copy = folder / "runs" / "tiny" / "seed_0"
             for command, argv in (
                 ("report", ["report", str(seed_copy)]),
@@ -1059,7 +1059,7 @@ def corrupt_run_dir(work: Path) -> None:
     by_variant: dict[int, list[tuple[str, dict[str, Any]]]] = {}
     for case, result in zip(cases, results):
         by_variant.setdefault(case["variant"], []).append((case["command"], result))
-    for index, (rel, damage, folder) in enumerate(variants):
+    for index, (rel, damage, folder, damaged) in enumerate(variants):
         derived = any(mark in rel.name for mark in DERIVED)
         parts, ok = [], True
         for command, result in by_variant[index]:
@@ -1076,11 +1076,13 @@ def corrupt_run_dir(work: Path) -> None:
                 ok = False
                 parts.append(f"{command}: rc {result['rc']}, not naming {rel.name}: {line[:160]}")
         target = folder / "runs" / "tiny" / "seed_0" / rel
-        after = "restored" if target.exists() and target.stat().st_size else "still damaged"
+        now = target.read_bytes() if target.exists() else None
+        after = ("still missing" if now is None else "still damaged" if now == damaged
+                 else "restored byte for byte" if now == (seed / rel).read_bytes() else "rewritten")
         last_rc = by_variant[index][-1][1]["rc"]
         if last_rc == 0:
-            parts.append(f"after run the file is {after}" + ("" if derived else " (not derived: " + (
-                "rebuilt" if after == "restored" else "the finished run does not read it again") + ")"))
+            parts.append(f"after run the file is {after}" + ("" if derived or after not in (
+                "still missing", "still damaged") else " (a finished run does not read it again)"))
         _record("corrupt", f"{rel} {damage}", "sb3-active report / select / run",
                 "each command: one clear line naming the file, or a recovery", ok, "; ".join(parts),
                 klass="clear" if ok else "traceback", derived=derived)
