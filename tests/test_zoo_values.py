@@ -74,6 +74,12 @@ YAML_CASES = [
     ("window: 3", "window: .nan", "exp.rule_kwargs"),
     ("seeds: [0]", "seeds: [0]\n  device: cuda:7", "exp.device"),
     ("seeds: [0]", "seeds: [0]\n  device: gpu", "exp.device"),
+    # gradient_steps: .nan was accepted, the others a TypeError traceback after an env step (benchmarks/faults.py)
+    ("batch_size: 16", "batch_size: 16, gradient_steps: .nan", "candidates[0].hyperparams.gradient_steps"),
+    ("batch_size: 16", "batch_size: 16, gradient_steps: .inf", "candidates[0].hyperparams.gradient_steps"),
+    ("batch_size: 16", "batch_size: 16, gradient_steps: 1.5", "candidates[0].hyperparams.gradient_steps"),
+    ("batch_size: 16", "batch_size: 16, gradient_steps: abc", "candidates[0].hyperparams.gradient_steps"),
+    ("batch_size: 16", "batch_size: 16, gradient_steps: -2", "candidates[0].hyperparams.gradient_steps"),
 ]
 
 
@@ -91,6 +97,26 @@ def test_bad_yaml_values_are_refused_at_load_time_and_nothing_is_trained(tmp_pat
     assert code == 2 and "Traceback" not in err and key in err
     assert len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "runs").exists()  # no dataset collected, nothing pretrained
+
+
+def test_a_model_that_cannot_be_built_is_one_line_naming_the_key(tmp_path, capsys):
+    """torch's error for a batch of 2**64 rows carries C++ frames on further lines: the message keeps the first."""
+    path = tmp_path / "exp.yml"
+    path.write_text(BASE.replace("values-never-collected-v0", "values-built-v0").replace(
+        "batch_size: 16", "batch_size: 18446744073709551616"))
+    code = main(["run", str(path), "--run-dir", str(tmp_path / "runs"), "--no-progress", "--workers", "0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    errors = [line for line in err if "error:" in line]
+    assert code == 2 and len(errors) == 1 and "key 'batch_size'" in errors[0], err
+    assert errors[0] == err[-1] and "Nothing was trained" in err[-1], err
+    assert not any((tmp_path / "runs").rglob("model.zip"))
+
+
+def test_gradient_steps_of_sb3_are_accepted(tmp_path):
+    path = tmp_path / "exp.yml"
+    for value in (-1, 0, 4):
+        path.write_text(BASE.replace("batch_size: 16", f"batch_size: 16, gradient_steps: {value}"))
+        assert load_config(path).candidates[0].hyperparams["gradient_steps"] == value
 
 
 def test_the_base_config_and_its_limits_are_accepted(tmp_path):
@@ -125,6 +151,11 @@ CLI_CASES = [
     (["replay", "BANK"], "BANK", "garbled"),
     (["replay", "BANK"], "BANK", "partial"),
     (["replay", "BANK"], "BANK", "values"),
+    # found by benchmarks/faults.py: a binary config and a garbage checkpoint were tracebacks, a YAML error 3 lines
+    (["run", "BANK"], "BANK", "garbled"),
+    (["run", "BANK"], "not valid YAML", "unclosed"),
+    (["collect", "Pendulum-v1", "--steps", "10", "--dataset-id", "test/values/garbage-policy-v0", "--policy", "BANK"],
+     "BANK", "garbled"),
 ]
 
 
@@ -137,6 +168,8 @@ def test_bad_command_lines_are_one_line_exit_2_and_nothing_is_done(tmp_path, cap
     bank_path = tmp_path / "bank.json"
     if bank == "garbled":
         bank_path.write_bytes(b"\xff\xfe{\x00garbage")
+    elif bank == "unclosed":
+        bank_path.write_text("exp: [\n")
     elif bank == "partial":
         bank_path.write_text(json.dumps(_bank_like(tmp_path)))
     elif bank == "values":
@@ -191,6 +224,21 @@ CONSTRUCTOR_CASES = [
     ({"log_interval": None}, LineageError, "log_interval"),
     ({"run_dir": "FILE"}, RunDirError, "FILE"),
     ({"run_dir": "FILE/sub"}, RunDirError, "FILE"),
+    # found by benchmarks/faults.py: the selection core's plain ValueError came through
+    ({"rule": "nosuch"}, LineageError, "nosuch"),
+    ({"rule": None}, LineageError, "rule"),
+    ({"rule": "active", "window": 0}, LineageError, "window"),
+    ({"rule": "active", "window": "x"}, LineageError, "window"),
+    ({"rule": "fta", "rule_kwargs": {"nosuch": 1}}, LineageError, "nosuch"),
+    ({"rule_kwargs": "x"}, LineageError, "rule_kwargs"),
+    ({"fixed_reset_seed": -1}, LineageError, "fixed_reset_seed"),  # was gymnasium's error after 100 env steps
+    ({"fixed_reset_seed": "x"}, LineageError, "fixed_reset_seed"),
+    ({"fixed_reset_seed": math.nan}, LineageError, "fixed_reset_seed"),
+    ({"fixed_reset_seed": 2**32}, LineageError, "fixed_reset_seed"),
+    ({"run_dir": 5}, LineageError, "run_dir"),
+    ({"tensorboard_log": 5}, LineageError, "tensorboard_log"),
+    ({"tensorboard_log": "FILE"}, RunDirError, "tensorboard_log"),
+    ({"env": "NoSuchEnv-v0"}, LineageError, "NoSuchEnv"),
 ]
 
 
@@ -198,7 +246,8 @@ CONSTRUCTOR_CASES = [
 def test_bad_constructor_arguments_are_refused_naming_them(tmp_path, kwargs, error, names):
     existing = tmp_path / "a_file"
     existing.write_text("not a folder")
-    kwargs = {k: (v.replace("FILE", str(existing)) if k == "run_dir" else v) for k, v in kwargs.items()}
+    kwargs = {k: (v.replace("FILE", str(existing)) if k in ("run_dir", "tensorboard_log") and isinstance(v, str)
+                  else v) for k, v in kwargs.items()}
     settings = {"env": _pendulum, "train_steps": 50, "eval_steps": 50, "run_dir": tmp_path / "run",
                 "pseudo_value": -1000.0, **kwargs}
     with pytest.raises(error) as info:
