@@ -16,9 +16,11 @@ __all__ = [
     "DiskFullError",
     "ExperimentError",
     "LineageError",
+    "PretrainError",
     "RunDirError",
     "RunDirLockedError",
     "SB3ActiveError",
+    "SelectionError",
 ]
 
 
@@ -52,6 +54,17 @@ class RunDirError(SB3ActiveError, ValueError):
 
 class ExperimentError(SB3ActiveError, RuntimeError):
     """An experiment cannot go on as asked; the message names the cause and the fix."""
+
+
+class SelectionError(SB3ActiveError, ValueError):
+    """The selection core (rules, forecasts, curve banks, synthetic banks) was given an argument it cannot use."""
+
+
+class PretrainError(SB3ActiveError, TypeError, ValueError):
+    """Offline pretraining was asked for something it cannot do (a step count, a model it cannot train).
+
+    Both a ``TypeError`` (a model of the wrong kind, as before) and a ``ValueError`` (a bad count, as before).
+    """
 
 
 class DiskFullError(SB3ActiveError, OSError):

@@ -9,6 +9,9 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_active import ActiveO2O
 from sb3_active.errors import LineageError
+from sb3_active.offline import TD3BC
+from sb3_active.selection.forecasting import forecast
+from sb3_active.selection.rules import make_rule
 
 
 def pendulum() -> gym.Env:
@@ -125,3 +128,68 @@ def test_bad_rule_and_settings(tmp_path):
             eval_episodes=2,
             run_dir=tmp_path,
         )
+
+
+# ------------------------------------------------------------------ the public functions outside ActiveO2O
+@pytest.mark.parametrize(
+    "call, names",
+    [
+        (lambda: make_rule("nosuch"), "nosuch"),
+        (lambda: make_rule("active", window=0), "window"),
+        (lambda: make_rule("active", window=float("nan")), "window"),
+        (lambda: forecast([1.0, float("nan")], 3, 1), "finite"),
+        (lambda: forecast([1.0, 2.0, 3.0], 0, 1), "window"),
+        (lambda: forecast([1.0, 2.0, 3.0], 3, -1), "horizon"),
+    ],
+    ids=["unknown-rule", "window-0", "window-nan", "forecast-nan", "forecast-window-0", "forecast-horizon-neg"],
+)
+def test_the_selection_core_raises_its_own_error_naming_the_argument(call, names):
+    """Found by benchmarks/faults.py: these were plain ValueErrors; now SelectionError (still a ValueError)."""
+    from sb3_active.errors import SB3ActiveError, SelectionError
+
+    with pytest.raises(SelectionError) as info:
+        call()
+    assert isinstance(info.value, SB3ActiveError) and isinstance(info.value, ValueError)
+    assert names in str(info.value)
+
+
+@pytest.mark.parametrize("kwargs, names", [({"gradient_steps": -1}, "gradient_steps"),
+                                           ({"gradient_steps": float("nan")}, "gradient_steps"),
+                                           ({"log_interval": 0}, "log_interval")])
+def test_pretrain_refuses_bad_counts_with_its_own_error(kwargs, names):
+    from stable_baselines3 import SAC
+
+    from sb3_active.errors import PretrainError
+    from sb3_active.offline import pretrain
+
+    data = _tiny_pendulum_data()
+    args = {"gradient_steps": 5, **kwargs}
+    with pytest.raises(PretrainError, match=names):
+        pretrain(SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]}), data, **args)
+    model = TD3BC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]})
+    with pytest.raises(PretrainError, match=names):
+        model.pretrain(data, **args)
+
+
+def test_pretrain_of_something_that_is_not_data_is_a_dataset_error():
+    from sb3_active.errors import DatasetError
+
+    model = TD3BC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]})
+    with pytest.raises(DatasetError, match="OfflineData"):
+        model.pretrain(None, gradient_steps=1)
+
+
+def _tiny_pendulum_data():
+    import gymnasium as gym
+    import numpy as np
+
+    from sb3_active.data import OfflineData
+
+    env = gym.make("Pendulum-v1")
+    n = 64
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(n, 3)).astype(np.float32)
+    act = rng.uniform(-2, 2, size=(n, 1)).astype(np.float32)
+    zeros = np.zeros(n, np.float32)
+    return OfflineData(obs, act, zeros, obs, zeros, zeros, np.zeros(n, np.int64), env.observation_space,
+                       env.action_space, dataset_id="test/tiny")

@@ -29,6 +29,8 @@ except ImportError:  # pragma: no cover - older SB3
     from stable_baselines3.common.utils import get_schedule_fn as _schedule
 
 from sb3_active.data import OfflineData
+from sb3_active.errors import DatasetError, PretrainError
+from sb3_active.numbers import is_whole_number
 from sb3_active.offline.buffers import OfflineReplayBuffer, OfflineReplaySamples
 
 if TYPE_CHECKING:
@@ -46,7 +48,17 @@ def resolve_data(data: DataLike) -> OfflineData:
         from sb3_active.data import load_dataset
 
         return load_dataset(str(data))
-    raise TypeError(f"Expected an OfflineData or a Minari dataset id, got {type(data).__name__}.")
+    raise DatasetError(
+        f"Expected an OfflineData or a Minari dataset id, got {type(data).__name__}. Fix: pass "
+        "sb3_active.data.load_dataset(...) or a dataset id."
+    )
+
+
+def _check_pretrain_counts(gradient_steps: Any, log_interval: Any) -> None:
+    """Refuse a ``gradient_steps`` that is not an integer >= 0 or a ``log_interval`` that is not one >= 1."""
+    for label, value, low in (("gradient_steps", gradient_steps, 0), ("log_interval", log_interval, 1)):
+        if not is_whole_number(value) or value < low:
+            raise PretrainError(f"{label} must be an integer >= {low}, got {value!r}.")
 
 
 class _LossHistory:
@@ -276,10 +288,7 @@ class OfflineAlgorithm:
             fine-tuning the rest (``sb3_active.callbacks.schedule``)
         :return: the model
         """
-        if gradient_steps < 0:
-            raise ValueError(f"gradient_steps must be >= 0, got {gradient_steps}")
-        if log_interval < 1:
-            raise ValueError(f"log_interval must be >= 1, got {log_interval}")
+        _check_pretrain_counts(gradient_steps, log_interval)
         span = _schedule_span(gradient_steps, schedule_steps, self.n_pretrain_steps)
         self.set_offline_data(data)
         assert self.replay_buffer is not None
@@ -436,11 +445,10 @@ def pretrain(
             schedule_steps=schedule_steps,
         )
     if not isinstance(model, OffPolicyAlgorithm):
-        raise TypeError(
+        raise PretrainError(
             f"pretrain needs an SB3 off-policy model (SAC, TD3, TQC, CrossQ, ...), got {type(model).__name__}."
         )
-    if gradient_steps < 0:
-        raise ValueError(f"gradient_steps must be >= 0, got {gradient_steps}")
+    _check_pretrain_counts(gradient_steps, log_interval)
     span = _schedule_span(gradient_steps, schedule_steps, getattr(model, "n_pretrain_steps", 0))
     set_offline_data(model, data)
     assert isinstance(model.replay_buffer, OfflineReplayBuffer)

@@ -39,7 +39,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_active.callbacks.selection import SelectionCallback
 from sb3_active.callbacks.tensorboard import LineageTensorBoardCallback
-from sb3_active.errors import LineageError, RunDirError, SB3ActiveError
+from sb3_active.errors import LineageError, RunDirError
 from sb3_active.locking import lock_run_dir
 from sb3_active.numbers import is_finite_number, is_whole_number
 from sb3_active.online.checks import check_model, lineage_names, offline_data_of
@@ -81,9 +81,7 @@ def _build_rule(
         params["window"] = window
     try:  # the selection core builds and checks it (an instance: no params)
         return make_rule(rule, **params)
-    except SB3ActiveError:
-        raise
-    except (TypeError, ValueError) as exc:  # the pure-numpy core raises builtin errors
+    except (TypeError, ValueError) as exc:  # SelectionError, or a builtin error of a rule's own constructor
         raise LineageError(f"rule={rule!r} with {params or 'no parameters'}: {exc} Fix: pass a valid rule name "
                            "and its parameters (sb3_active.selection.rules.RULES).") from None
 

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_active.errors import RunDirError
+from sb3_active.errors import RunDirError, SelectionError
 from sb3_active.selection.budget import check_budget
 from sb3_active.selection.rules import SelectionRule, make_rule
 from sb3_active.selection.state import SelectionState
@@ -44,15 +44,15 @@ def _as_curves(name: str, array: Any) -> np.ndarray:
     try:
         curves = np.array(array, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"CurveBank {name} must be a (K, N+1) array of numbers: {exc}") from exc
+        raise SelectionError(f"CurveBank {name} must be a (K, N+1) array of numbers: {exc}") from exc
     if curves.ndim != 2 or curves.shape[0] < 1 or curves.shape[1] < 1:
-        raise ValueError(
+        raise SelectionError(
             f"CurveBank {name} must have shape (K, N+1) with K >= 1 lineages and column j = 0 for the "
             f"pretrained policy, got shape {curves.shape}."
         )
     if not np.all(np.isfinite(curves)):
         bad = np.argwhere(~np.isfinite(curves))[0]
-        raise ValueError(
+        raise SelectionError(
             f"CurveBank {name} has a non-finite entry at lineage {bad[0]}, iteration {bad[1]}; "
             "record the lineage again or drop it."
         )
@@ -98,12 +98,12 @@ class CurveBank:
         if self.true_values is not None:
             self.true_values = _as_curves("true_values", self.true_values)
             if self.true_values.shape != self.values.shape:
-                raise ValueError(
+                raise SelectionError(
                     f"CurveBank true_values has shape {self.true_values.shape} but values has "
                     f"{self.values.shape}; both hold the same policies."
                 )
         if self.pseudo_value is None or not math.isfinite(float(self.pseudo_value)):
-            raise ValueError(
+            raise SelectionError(
                 f"CurveBank needs a finite pseudo_value (v_R, the random policy's value), got "
                 f"{self.pseudo_value!r}; measure it with sb3_active.data.random_policy_value(env)."
             )
@@ -111,7 +111,7 @@ class CurveBank:
         for name in ("train_steps", "eval_steps"):
             steps = getattr(self, name)
             if isinstance(steps, bool) or int(steps) != steps or steps < 1:
-                raise ValueError(f"CurveBank {name} must be a positive integer, got {steps!r}.")
+                raise SelectionError(f"CurveBank {name} must be a positive integer, got {steps!r}.")
             setattr(self, name, int(steps))
         self.names = (
             [f"lineage_{i}" for i in range(k)] if self.names is None else [str(n) for n in self.names]
@@ -119,7 +119,7 @@ class CurveBank:
         self.configs = [{} for _ in range(k)] if self.configs is None else [dict(c) for c in self.configs]
         for label, items in (("names", self.names), ("configs", self.configs), ("seeds", self.seeds)):
             if items is not None and len(items) != k:
-                raise ValueError(
+                raise SelectionError(
                     f"CurveBank has {k} lineages but {len(items)} {label}; give one per lineage."
                 )
         if self.seeds is not None:
@@ -342,7 +342,7 @@ def replay(
     rule = make_rule(rule)
     n = bank.n_iterations if n_iterations is None else n_iterations
     if isinstance(n, bool) or int(n) != n or not 0 <= n <= bank.n_iterations:
-        raise ValueError(
+        raise SelectionError(
             f"n_iterations must be an integer in [0, {bank.n_iterations}] (the bank records {bank.n_iterations} "
             f"iterations per lineage), got {n_iterations!r}."
         )

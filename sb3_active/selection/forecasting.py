@@ -43,6 +43,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sb3_active.errors import SelectionError
+
 __all__ = ["EPS_REL", "Forecast", "forecast", "forecast_horizon"]
 
 #: Relative size of the floor ``ε`` on the forecast scale (see the module docstring).
@@ -104,13 +106,13 @@ def forecast(values: Sequence[float] | np.ndarray, window: int, horizon: int) ->
     )
     v = [float(x) for x in v]
     if not v:
-        raise ValueError("forecast() needs at least one value; start a lineage with V = [v_R, v_R].")
+        raise SelectionError("forecast() needs at least one value; start a lineage with V = [v_R, v_R].")
     if not all(math.isfinite(x) for x in v):
-        raise ValueError(f"forecast() got non-finite values {v}; every value estimate must be finite.")
+        raise SelectionError(f"forecast() got non-finite values {v}; every value estimate must be finite.")
     if isinstance(window, bool) or int(window) != window or window < 1:
-        raise ValueError(f"window must be an integer >= 1, got {window!r}.")
+        raise SelectionError(f"window must be an integer >= 1, got {window!r}.")
     if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 0:
-        raise ValueError(f"horizon must be an integer >= 0, got {horizon!r}.")
+        raise SelectionError(f"horizon must be an integer >= 0, got {horizon!r}.")
     window, horizon = int(window), int(horizon)
 
     n = min(window, len(v))

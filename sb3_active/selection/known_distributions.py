@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from functools import cache
 
+from sb3_active.errors import SelectionError
+
 __all__ = ["OptimalPlan", "solve_known_distributions"]
 
 Number = int | float | Fraction
@@ -39,7 +41,7 @@ def _exact(x: Number) -> Fraction:
     if isinstance(x, int):
         return Fraction(x)
     if not math.isfinite(float(x)):
-        raise ValueError(f"values and probabilities must be finite, got {x!r}.")
+        raise SelectionError(f"values and probabilities must be finite, got {x!r}.")
     return Fraction(repr(float(x)))  # the decimal the float spells
 
 
@@ -64,7 +66,7 @@ class OptimalPlan:
         already spent) with best value ``best``, then acting optimally."""
         key = (self.n_iterations - int(iteration), _exact(best))
         if key not in self._q:
-            raise ValueError(
+            raise SelectionError(
                 f"no state (iteration {iteration}, best {best}) in the plan: iteration must be in "
                 f"[0, {self.n_iterations}) and best the initial best or a value some configuration can produce."
             )
@@ -102,16 +104,16 @@ def solve_known_distributions(
         plan.plan()  # [1, 0, 0]: configuration 2 first, then 1, 1
     """
     if not arms:
-        raise ValueError("solve_known_distributions needs at least one configuration.")
+        raise SelectionError("solve_known_distributions needs at least one configuration.")
     if isinstance(n_iterations, bool) or int(n_iterations) != n_iterations or n_iterations < 1:
-        raise ValueError(f"n_iterations must be an integer >= 1, got {n_iterations!r}.")
+        raise SelectionError(f"n_iterations must be an integer >= 1, got {n_iterations!r}.")
     exact_arms: list[dict[Fraction, Fraction]] = []
     for i, arm in enumerate(arms):
         dist: dict[Fraction, Fraction] = {}
         for value, prob in dict(arm).items():
             p = _exact(prob)
             if p < 0:
-                raise ValueError(
+                raise SelectionError(
                     f"configuration {i} has a negative probability {prob!r} for value {value!r}."
                 )
             if p > 0:
@@ -119,7 +121,7 @@ def solve_known_distributions(
         total = sum(dist.values(), Fraction(0))
         if total != 1:
             if not dist or abs(float(total) - 1.0) > 1e-9:
-                raise ValueError(f"the probabilities of configuration {i} sum to {float(total)}, not 1.")
+                raise SelectionError(f"the probabilities of configuration {i} sum to {float(total)}, not 1.")
             dist = {v: p / total for v, p in dist.items()}
         exact_arms.append(dist)
     support = sorted({v for dist in exact_arms for v in dist})

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_active.errors import SelectionError
 from sb3_active.storage import to_jsonable
 
 __all__ = ["SelectionState"]
@@ -38,11 +39,11 @@ class SelectionState:
 
     def __init__(self, n_lineages: int, n_iterations: int, pseudo_value: float, seed: int = 0) -> None:
         if int(n_lineages) != n_lineages or n_lineages < 1:
-            raise ValueError(f"n_lineages must be an integer >= 1, got {n_lineages!r}.")
+            raise SelectionError(f"n_lineages must be an integer >= 1, got {n_lineages!r}.")
         if int(n_iterations) != n_iterations or n_iterations < 0:
-            raise ValueError(f"n_iterations must be an integer >= 0, got {n_iterations!r}.")
+            raise SelectionError(f"n_iterations must be an integer >= 0, got {n_iterations!r}.")
         if not math.isfinite(float(pseudo_value)):
-            raise ValueError(
+            raise SelectionError(
                 f"pseudo_value (v_R, the random policy's value) must be finite, got {pseudo_value!r}."
             )
         self.n_iterations = int(n_iterations)
@@ -86,17 +87,17 @@ class SelectionState:
             (no iteration spent, at most once per lineage)
         """
         if int(lineage) != lineage or not 0 <= lineage < self.n_lineages:
-            raise ValueError(f"lineage must be an index in [0, {self.n_lineages}), got {lineage!r}.")
+            raise SelectionError(f"lineage must be an index in [0, {self.n_lineages}), got {lineage!r}.")
         lineage = int(lineage)
         value = float(value)
         if not math.isfinite(value):
-            raise ValueError(
+            raise SelectionError(
                 f"the value estimate of lineage {lineage} is {value}; evaluations must return finite values "
                 "(check the environment's rewards and the evaluation episode count)."
             )
         if fine_tuned:
             if self.iterations_spent >= self.n_iterations:
-                raise ValueError(
+                raise SelectionError(
                     f"all {self.n_iterations} fine-tuning iterations are spent; record() was called once too often."
                 )
             self.values[lineage].append(value)
@@ -104,7 +105,7 @@ class SelectionState:
             iteration = len(self.values[lineage])
         else:
             if self.pretrained_values[lineage] is not None:
-                raise ValueError(f"the pretrained policy of lineage {lineage} was already evaluated.")
+                raise SelectionError(f"the pretrained policy of lineage {lineage} was already evaluated.")
             self.pretrained_values[lineage] = value
             iteration = 0
         self.history.append([lineage, iteration, value])
@@ -133,7 +134,7 @@ class SelectionState:
         """Inverse of :meth:`to_dict`."""
         version = data.get("version")
         if version != _STATE_VERSION:
-            raise ValueError(
+            raise SelectionError(
                 f"selection state version {version!r} is not supported (this library reads version "
                 f"{_STATE_VERSION}); re-create the run with this version of sb3-active."
             )

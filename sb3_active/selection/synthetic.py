@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from sb3_active.errors import SelectionError
 from sb3_active.selection.bank import CurveBank
 
 __all__ = [
@@ -158,7 +159,7 @@ def sample_curve(
     :return: ``(N+1,)`` float array
     """
     if kind not in CURVE_KINDS:
-        raise ValueError(f"unknown curve kind {kind!r}; valid kinds: {', '.join(CURVE_KINDS)}.")
+        raise SelectionError(f"unknown curve kind {kind!r}; valid kinds: {', '.join(CURVE_KINDS)}.")
     p = params or CurveParams()
     n = int(n_iterations)
     j = np.arange(n + 1, dtype=np.float64)
@@ -228,19 +229,19 @@ def make_synthetic_bank(
     mix_name = mix if isinstance(mix, str) else "custom"
     if isinstance(mix, str):
         if mix not in MIXES:
-            raise ValueError(
+            raise SelectionError(
                 f"unknown curve mix {mix!r}; valid mixes: {', '.join(MIXES)} (or a dict kind -> p)."
             )
         mix = MIXES[mix]
     kinds = list(mix)
     for kind in kinds:
         if kind not in CURVE_KINDS:
-            raise ValueError(
+            raise SelectionError(
                 f"unknown curve kind {kind!r} in the mix; valid kinds: {', '.join(CURVE_KINDS)}."
             )
     weights = np.array([float(mix[k]) for k in kinds])
     if np.any(weights < 0) or not weights.sum() > 0:
-        raise ValueError(f"curve mix probabilities must be >= 0 and not all 0, got {dict(mix)}.")
+        raise SelectionError(f"curve mix probabilities must be >= 0 and not all 0, got {dict(mix)}.")
     rng = np.random.default_rng(seed)
     drawn = rng.choice(len(kinds), size=int(n_lineages), p=weights / weights.sum())
     true = np.stack([sample_curve(kinds[d], n_iterations, rng, p) for d in drawn])

@@ -6,6 +6,7 @@ import inspect
 import math
 from typing import Any, ClassVar
 
+from sb3_active.errors import SelectionError
 from sb3_active.numbers import is_whole_number
 from sb3_active.selection.state import SelectionState
 
@@ -82,7 +83,7 @@ class SelectionRule:
     def returned(self, state: SelectionState) -> tuple[int, int]:
         """``(lineage, iteration)`` of the policy the procedure returns (default: the best estimate)."""
         if state.best is None:
-            raise ValueError(
+            raise SelectionError(
                 f"rule {self.name!r} evaluated no policy, so it has nothing to return; the budget must pay "
                 f"for at least {max(1, self.min_iterations(state.n_lineages))} iteration(s)."
             )
@@ -107,7 +108,7 @@ class SelectionRule:
 
 def _check_window(window: int) -> int:
     if not is_whole_number(window) or window < 3:
-        raise ValueError(
+        raise SelectionError(
             f"window must be an integer >= 3 (a line plus one residual degree of freedom), got {window!r}."
         )
     return int(window)

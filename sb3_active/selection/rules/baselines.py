@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+from sb3_active.errors import SelectionError
 from sb3_active.selection.rules.base import SelectionRule, _first_argmax, _first_argmin, _ranking
 from sb3_active.selection.state import SelectionState
 
@@ -63,11 +64,11 @@ class SuccessiveHalvingRule(SelectionRule):
     def __init__(self, eta: int = 2, first_round: int | None = None) -> None:
         super().__init__()
         if isinstance(eta, bool) or int(eta) != eta or eta < 2:
-            raise ValueError(f"eta (the halving factor) must be an integer >= 2, got {eta!r}.")
+            raise SelectionError(f"eta (the halving factor) must be an integer >= 2, got {eta!r}.")
         if first_round is not None and (
             isinstance(first_round, bool) or int(first_round) != first_round or first_round < 1
         ):
-            raise ValueError(f"first_round must be None or an integer >= 1, got {first_round!r}.")
+            raise SelectionError(f"first_round must be None or an integer >= 1, got {first_round!r}.")
         self.eta = int(eta)
         self.first_round = None if first_round is None else int(first_round)
 
@@ -141,11 +142,11 @@ class D3RBRule(SelectionRule):
     def __init__(self, c: float = 1.0, delta: float = 0.05, d_min: float = 1.0) -> None:
         super().__init__()
         if not math.isfinite(float(c)) or c <= 0:
-            raise ValueError(f"c (the confidence-width constant) must be finite and > 0, got {c!r}.")
+            raise SelectionError(f"c (the confidence-width constant) must be finite and > 0, got {c!r}.")
         if not 0.0 < float(delta) < 1.0:
-            raise ValueError(f"delta (the failure probability) must be in (0, 1), got {delta!r}.")
+            raise SelectionError(f"delta (the failure probability) must be in (0, 1), got {delta!r}.")
         if not math.isfinite(float(d_min)) or d_min <= 0:
-            raise ValueError(f"d_min (the initial regret coefficient) must be finite and > 0, got {d_min!r}.")
+            raise SelectionError(f"d_min (the initial regret coefficient) must be finite and > 0, got {d_min!r}.")
         self.c = float(c)
         self.delta = float(delta)
         self.d_min = float(d_min)

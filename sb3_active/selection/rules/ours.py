@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import statistics
 
+from sb3_active.errors import SelectionError
 from sb3_active.selection.rules.base import _first_argmin, _ranking
 from sb3_active.selection.rules.paper import ActiveRule
 from sb3_active.selection.state import SelectionState
@@ -93,11 +94,11 @@ class ActiveCommitRule(ActiveRule):
     ) -> None:
         super().__init__(window)
         if not math.isfinite(float(evidence)) or evidence <= 0:
-            raise ValueError(f"evidence must be a finite number > 0, got {evidence!r}.")
+            raise SelectionError(f"evidence must be a finite number > 0, got {evidence!r}.")
         if isinstance(shortlist, bool) or int(shortlist) != shortlist or shortlist < 1:
-            raise ValueError(f"shortlist must be an integer >= 1, got {shortlist!r}.")
+            raise SelectionError(f"shortlist must be an integer >= 1, got {shortlist!r}.")
         if not 0.0 < float(share) <= 1.0:
-            raise ValueError(f"share must be in (0, 1], got {share!r}.")
+            raise SelectionError(f"share must be in (0, 1], got {share!r}.")
         self.evidence = float(evidence)
         self.shortlist = int(shortlist)
         self.share = float(share)
@@ -179,7 +180,7 @@ class ActiveAutoRule(ActiveCommitRule):
     ) -> None:
         super().__init__(window, evidence, shortlist, share)
         if isinstance(ratio, bool) or not math.isfinite(float(ratio)) or ratio <= 0:
-            raise ValueError(f"ratio (iterations per candidate) must be a finite number > 0, got {ratio!r}.")
+            raise SelectionError(f"ratio (iterations per candidate) must be a finite number > 0, got {ratio!r}.")
         self.ratio = float(ratio)
 
     def commits(self, n_lineages: int, n_iterations: int) -> bool:
@@ -225,7 +226,7 @@ class ActiveHalvingRule(ActiveRule):
     def __init__(self, window: int = 3, eta: int = 3) -> None:
         super().__init__(window)
         if isinstance(eta, bool) or int(eta) != eta or eta < 2:
-            raise ValueError(f"eta (the halving factor) must be an integer >= 2, got {eta!r}.")
+            raise SelectionError(f"eta (the halving factor) must be an integer >= 2, got {eta!r}.")
         self.eta = int(eta)
 
     def select(self, state: SelectionState) -> int | None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from sb3_active.errors import SelectionError
 from sb3_active.selection.forecasting import Forecast, forecast, forecast_horizon
 from sb3_active.selection.rules.base import SelectionRule, _check_window, _first_argmin
 from sb3_active.selection.state import SelectionState
@@ -92,7 +93,7 @@ class UCBRule(_ForecastRule):
     def __init__(self, c: float = 1.0, window: int = 3) -> None:
         super().__init__(window)
         if not math.isfinite(float(c)) or c < 0:
-            raise ValueError(f"c (the exploration constant) must be finite and >= 0, got {c!r}.")
+            raise SelectionError(f"c (the exploration constant) must be finite and >= 0, got {c!r}.")
         self.c = float(c)
 
     def scores(self, state: SelectionState, forecasts: list[Forecast]) -> list[float]:

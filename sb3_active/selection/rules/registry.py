@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from sb3_active.errors import SelectionError
 from sb3_active.selection.rules.base import SelectionRule, _init_params
 from sb3_active.selection.rules.baselines import (
     BestRule,
@@ -50,7 +51,7 @@ def rule_parameters(name: str) -> list[str]:
     """
     key = str(name).lower()
     if key not in RULES:
-        raise ValueError(f"unknown selection rule {name!r}; valid rules: {', '.join(sorted(RULES))}.")
+        raise SelectionError(f"unknown selection rule {name!r}; valid rules: {', '.join(sorted(RULES))}.")
     return _init_params(RULES[key])
 
 
@@ -64,7 +65,7 @@ def make_rule(name: str | SelectionRule, **params: Any) -> SelectionRule:
     """
     if isinstance(name, SelectionRule):
         if params:
-            raise ValueError(
+            raise SelectionError(
                 f"make_rule got a rule instance {name!r} and parameters {sorted(params)}; pass one."
             )
         return name
@@ -73,7 +74,7 @@ def make_rule(name: str | SelectionRule, **params: Any) -> SelectionRule:
     cls = RULES[key]
     unknown = sorted(set(params) - set(valid))
     if unknown:
-        raise ValueError(
+        raise SelectionError(
             f"selection rule {key!r} has no parameter(s) {', '.join(unknown)}; "
             f"valid parameters: {', '.join(valid) if valid else 'none'}."
         )
