@@ -6,8 +6,7 @@ does not pay for torch, and ``from sb3_active import IQL`` works as usual.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from sb3_active.lazy import lazy_exports
 
 __version__ = "0.1.0"
 
@@ -74,14 +73,4 @@ __all__ = [  # noqa: RUF022 - grouped by layer, like _EXPORTS
 ]
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sb3_active' has no attribute '{name}'")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(__all__)
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS, __all__)

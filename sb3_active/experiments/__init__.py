@@ -7,8 +7,7 @@ Public names are imported lazily (as ``sb3_active``'s are), so ``sb3-active --he
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from sb3_active.lazy import lazy_exports
 
 # public name -> module that defines it
 _EXPORTS: dict[str, str] = {
@@ -85,14 +84,4 @@ __all__ = [  # noqa: RUF022 - grouped by module, like _EXPORTS
 ]
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sb3_active.experiments' has no attribute '{name}'")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(__all__)
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS, __all__)
