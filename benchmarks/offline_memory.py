@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     gc.collect()
     result: dict[str, Any] = {
-        "command": "cd " + shlex.quote(str(ROOT)) + " && " + shlex.join([".venv/bin/python", *sys.argv]),
+        "command": shlex.join([".venv/bin/python", *sys.argv]),  # run from the repository root
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         "settings": {k: v for k, v in vars(args).items()},
         "rss_after_imports": rss(),

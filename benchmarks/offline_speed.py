@@ -325,7 +325,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         )
 
     result: dict[str, Any] = {
-        "command": "cd " + shlex.quote(str(ROOT)) + " && " + shlex.join([".venv/bin/python", *sys.argv]),
+        "command": shlex.join([".venv/bin/python", *sys.argv]),  # run from the repository root
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         "machine": {
             "cpu": _cpu_model(),
