@@ -1,6 +1,7 @@
 """The README's and docs/'s Python examples run, in a tiny setting, so the documentation cannot rot.
 
-Every ```` ```python ```` block of ``README.md`` and ``docs/*.md`` is executed; the blocks of one file run in
+Every ```` ```yaml ```` block that is a whole experiment loads through the config validator, and every
+```` ```python ```` block of ``README.md`` and ``docs/*.md`` is executed; the blocks of one file run in
 order in one fresh Python process (later blocks may use earlier names), in a temporary folder, with this
 session's Minari root. An HTML comment on the line before a block steers it:
 
@@ -24,6 +25,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 _FENCE = re.compile(r"^```python\n(.*?)^```$", re.MULTILINE | re.DOTALL)
+_YAML_FENCE = re.compile(r"^```yaml\n(.*?)^```$", re.MULTILINE | re.DOTALL)
 _DIRECTIVE = re.compile(r"<!--\s*docs-test:(.*?)-->\s*$")
 
 
@@ -73,6 +75,9 @@ def test_every_page_with_code_is_collected_and_skips_say_why():
     assert sum(len(b) for b in found.values()) >= 6
     assert found["README.md"] and not any(b.skip for b in found["README.md"])
     assert {"online.md", "offline.md", "selection.md", "data.md"} <= {n for n, b in found.items() if b}
+    experiments = {p.name for p in PAGES for m in _YAML_FENCE.finditer(p.read_text(encoding="utf-8"))
+                   if "env_id:" in m.group(1)}
+    assert {"README.md", "configs.md"} <= experiments  # the YAML examples test_the_whole_experiments_of_a_page_load loads
 
 
 @pytest.mark.timeout(600)
@@ -89,3 +94,18 @@ def test_the_examples_of_a_page_run(page: Path, tmp_path: Path):
     script.write_text("\n\n".join(parts) + "\n", encoding="utf-8")
     proc = subprocess.run([sys.executable, str(script)], check=False, cwd=tmp_path, capture_output=True, text=True, timeout=590)
     assert proc.returncode == 0, f"{page.name}'s examples failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+def test_the_whole_experiments_of_a_page_load(page: Path, tmp_path: Path, monkeypatch):
+    """Every YAML block that is a whole experiment (it names an ``env_id``) loads and passes validation."""
+    from sb3_active.experiments.config import load_config
+
+    monkeypatch.setenv("SB3ACTIVE_BEHAVIOR_DIR", str(tmp_path))
+    for k, text in enumerate(m.group(1) for m in _YAML_FENCE.finditer(page.read_text(encoding="utf-8"))):
+        if "env_id:" not in text:
+            continue
+        path = tmp_path / f"{page.stem}_{k}.yml"
+        path.write_text(text, encoding="utf-8")
+        config = load_config(path)
+        assert config.candidates and config.n_iterations >= 1
