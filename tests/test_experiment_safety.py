@@ -3,6 +3,7 @@ accepted, the dataset fingerprint, CLI resume without pickles, workers that die 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import pickle
@@ -12,6 +13,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -99,10 +101,9 @@ def test_a_dataset_rewritten_under_the_same_id_is_refused(tiny, tmp_path):
         prepare_run_dir(config, paths, 0, shorter)
 
 
-# ---------------------------------------------------------------------------------- 1. the seed folder lock
-def test_a_second_experiment_process_on_a_seed_folder_fails_at_once(tiny, tmp_path):
-    config, _, _ = tiny
-    seed_dir = run_paths(config, 0, tmp_path).root
+@contextlib.contextmanager
+def _lock_held_by_another_process(seed_dir: Path) -> Iterator[int]:
+    """A child process holds ``seed_dir``'s run-dir lock for the block; yields its PID, kills it afterwards."""
     code = (
         "import sys, time\nfrom sb3_active.locking import lock_run_dir\n"
         "lock = lock_run_dir(sys.argv[1], 'sb3-active run')\nprint('held', flush=True)\ntime.sleep(120)\n"
@@ -110,14 +111,22 @@ def test_a_second_experiment_process_on_a_seed_folder_fails_at_once(tiny, tmp_pa
     proc = subprocess.Popen([sys.executable, "-c", code, str(seed_dir)], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "held"
-        t0 = time.monotonic()
-        with pytest.raises(RunDirLockedError, match=f"PID {proc.pid}"):
-            run_experiment(config, root=tmp_path, seeds=[0], workers=0, stages=("pretrain",), progress_bar=False)
-        assert time.monotonic() - t0 < 10  # validation (a few model builds) and the lock, no training
-        assert not (seed_dir / "experiment.json").exists()
+        yield proc.pid
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
+
+
+# ---------------------------------------------------------------------------------- 1. the seed folder lock
+def test_a_second_experiment_process_on_a_seed_folder_fails_at_once(tiny, tmp_path):
+    config, _, _ = tiny
+    seed_dir = run_paths(config, 0, tmp_path).root
+    with _lock_held_by_another_process(seed_dir) as pid:
+        t0 = time.monotonic()
+        with pytest.raises(RunDirLockedError, match=f"PID {pid}"):
+            run_experiment(config, root=tmp_path, seeds=[0], workers=0, stages=("pretrain",), progress_bar=False)
+        assert time.monotonic() - t0 < 10  # validation (a few model builds) and the lock, no training
+        assert not (seed_dir / "experiment.json").exists()
 
 
 # --------------------------------------------------------------- 8. CLI resume rebuilds envs from the dataset
@@ -401,17 +410,8 @@ def test_a_second_run_on_a_locked_fresh_dir_fails_before_collecting(tiny_experim
     dataset_id = "test/pendulum/locked-first-v0"
     config = _config(tmp_path, tiny_experiment_yaml, [("test/pendulum/tiny-experiment-v0", dataset_id)])
     seed_dir = run_paths(config, 0, tmp_path / "runs").root
-    code = (
-        "import sys, time\nfrom sb3_active.locking import lock_run_dir\n"
-        "lock = lock_run_dir(sys.argv[1], 'sb3-active run')\nprint('held', flush=True)\ntime.sleep(120)\n"
-    )
-    proc = subprocess.Popen([sys.executable, "-c", code, str(seed_dir)], stdout=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout.readline().strip() == "held"
-        with pytest.raises(RunDirLockedError, match=f"PID {proc.pid}"):
+    with _lock_held_by_another_process(seed_dir) as pid:
+        with pytest.raises(RunDirLockedError, match=f"PID {pid}"):
             run_experiment(config, root=tmp_path / "runs", seeds=[0], workers=0, stages=("pretrain",),
                            progress_bar=False)
         assert not dataset_exists(dataset_id)  # refused before the dataset stage
-    finally:
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
