@@ -11,7 +11,8 @@ from sb3_active.errors import ConfigError
 from sb3_active.experiments.config.algorithms import _SPECIAL_HYPERPARAMS, algorithm_registry
 from sb3_active.experiments.config.pyexpr import parse_policy_kwargs
 from sb3_active.experiments.config.schema import CandidateSpec
-from sb3_active.experiments.config.validate import _LINEAR, device_problem
+from sb3_active.experiments.config.validate import _LINEAR, REPLAY_BUFFER_CLASSES, device_problem
+from sb3_active.experiments.config.zoo_compat import import_path
 
 if TYPE_CHECKING:
     from sb3_active.experiments.config import ExperimentConfig
@@ -20,18 +21,8 @@ __all__ = ["build_model", "resolve_hyperparams", "validate_candidates"]
 
 
 def _resolve_replay_buffer_class(name: str) -> type:
-    from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
-    from stable_baselines3.her import HerReplayBuffer
-
-    from sb3_active.offline.buffers import OfflineReplayBuffer
-
-    table = {
-        "ReplayBuffer": ReplayBuffer,
-        "DictReplayBuffer": DictReplayBuffer,
-        "HerReplayBuffer": HerReplayBuffer,
-        "OfflineReplayBuffer": OfflineReplayBuffer,
-    }
-    return table[name.rsplit(".", 1)[-1]]
+    """The class a config's ``replay_buffer_class`` names (checked against ``REPLAY_BUFFER_CLASSES`` when loaded)."""
+    return import_path(REPLAY_BUFFER_CLASSES[name.rsplit(".", 1)[-1]])
 
 
 def resolve_hyperparams(hyperparams: Mapping[str, Any], action_dim: int | None = None) -> dict[str, Any]:

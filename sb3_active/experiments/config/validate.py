@@ -17,7 +17,13 @@ __all__ = ["MAX_SEED", "device_problem"]
 
 
 #: ``replay_buffer_class`` names a config may give (the zoo writes the bare class name)
-_REPLAY_BUFFER_CLASSES = ("ReplayBuffer", "DictReplayBuffer", "HerReplayBuffer", "OfflineReplayBuffer")
+#: the replay buffer classes a config may name (by class name) -> where each is defined
+REPLAY_BUFFER_CLASSES: dict[str, str] = {
+    "ReplayBuffer": "stable_baselines3.common.buffers.ReplayBuffer",
+    "DictReplayBuffer": "stable_baselines3.common.buffers.DictReplayBuffer",
+    "HerReplayBuffer": "stable_baselines3.her.HerReplayBuffer",
+    "OfflineReplayBuffer": "sb3_active.offline.buffers.OfflineReplayBuffer",
+}
 
 
 _LINEAR = re.compile(r"^lin_([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)$")
@@ -160,8 +166,8 @@ def _check_hyperparam_value(v: _Validator, key: str, name: str, value: Any, cls:
     if name == "replay_buffer_class":
         if value is None:
             return value
-        if not isinstance(value, str) or value.rsplit(".", 1)[-1] not in _REPLAY_BUFFER_CLASSES:
-            raise v.error(key, f"unknown replay buffer class {value!r}", ", ".join(_REPLAY_BUFFER_CLASSES))
+        if not isinstance(value, str) or value.rsplit(".", 1)[-1] not in REPLAY_BUFFER_CLASSES:
+            raise v.error(key, f"unknown replay buffer class {value!r}", ", ".join(REPLAY_BUFFER_CLASSES))
         return value
     if name == "replay_buffer_kwargs":
         if isinstance(value, str):
