@@ -222,6 +222,15 @@ def run_cli(argv: list[str], log: Path) -> None:
         raise SystemExit(f"command failed (exit {rc}): {shlex.join(cmd)}\n" + "\n".join(tail))
 
 
+def from_root(path: Path) -> str:
+    """``path`` as the CLI (run from ``ROOT``) should be given it: relative to the repository root where it lies
+    inside it, so that no absolute path of this machine reaches a bank's metadata (``config_file``) or a log."""
+    try:
+        return str(path.resolve().relative_to(ROOT.resolve()))
+    except ValueError:
+        return str(path)
+
+
 def compute_file(work: Path, name: str, seed: int) -> Path:
     return work / "logs" / f"{name}_bank_seed{seed}.compute.json"
 
@@ -353,7 +362,7 @@ def stage_banks(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, 
     for seed in args.bank_seeds:
         target = result_bank_path(results, args.tag, spec.name, seed)
         if not bank_path(work, spec.name, seed).is_file():
-            timed_cli(["bank", str(config_file), "--run-dir", str(work / "runs"), "--seed", str(seed), "--no-progress",
+            timed_cli(["bank", from_root(config_file), "--run-dir", from_root(work / "runs"), "--seed", str(seed), "--no-progress",
                        *parallel_args(args)], work / "logs" / f"{spec.name}_bank_seed{seed}.log",
                       compute_file(work, spec.name, seed))
         results.mkdir(parents=True, exist_ok=True)
@@ -365,7 +374,7 @@ def stage_banks(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, 
 def stage_live(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, work: Path, results: Path) -> None:
     for seed in args.bank_seeds:
         if bank_path(work, spec.name, seed).is_file():
-            run_cli(["select", str(config_file), "--run-dir", str(work / "runs"), "--seed", str(seed),
+            run_cli(["select", from_root(config_file), "--run-dir", from_root(work / "runs"), "--seed", str(seed),
                      "--no-progress"], work / "logs" / f"{spec.name}_live_seed{seed}.log")
             update_facts(results, args.tag, spec.name, seed, work, spec.dataset_id)
 
