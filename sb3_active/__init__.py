@@ -34,6 +34,7 @@ _EXPORTS: dict[str, str] = {
     # selection core
     "forecast": "sb3_active.selection.forecasting",
     "make_rule": "sb3_active.selection.rules",
+    "RuleSpec": "sb3_active.selection.rules",
     "CurveBank": "sb3_active.selection.bank",
     "replay": "sb3_active.selection.bank",
     # online stage
@@ -63,6 +64,7 @@ __all__ = [  # noqa: RUF022 - grouped by layer, like _EXPORTS
     "pretrain",
     "forecast",
     "make_rule",
+    "RuleSpec",
     "CurveBank",
     "replay",
     "ActiveO2O",

@@ -66,6 +66,38 @@ def test_another_config_or_other_online_settings_are_refused(tiny_experiment, ti
         select(load_config(other), 0, paths, ensure_dataset(config), progress_bar=False)
 
 
+def test_a_run_builds_its_rule_once_and_once_again_on_resume(tiny_experiment, tmp_path: Path, monkeypatch):
+    """The config holds a RuleSpec; ``select`` builds it into the one rule object the run and its plan use, and a
+    resumed run builds it once more, from the run dir's ``config.json`` (issue 19)."""
+    import shutil
+
+    from sb3_active.selection.rules import RuleSpec
+
+    config, root = tiny_experiment
+    assert config.rule_spec == RuleSpec("active")
+    source = run_paths(config, 0, root)
+    paths = run_paths(config, 0, tmp_path / "runs")
+    shutil.copytree(source.root, paths.root)
+    shutil.rmtree(paths.online)  # the pretrained candidates, no online stage yet
+    built: list[object] = []
+    original = RuleSpec.build
+
+    def counting_build(self):
+        rule = original(self)
+        built.append(rule)
+        return rule
+
+    monkeypatch.setattr(RuleSpec, "build", counting_build)
+    data = ensure_dataset(config)
+    selector = select(config, 0, paths, data, progress_bar=False)
+    assert len(built) == 1 and selector.rule is built[0]
+    selector.close()
+    assert json.loads((paths.online / "config.json").read_text())["rule"] == {"name": "active", "params": {"window": 3}}
+    resumed = select(config, 0, paths, data, progress_bar=False)
+    assert len(built) == 2 and resumed.rule is built[1]
+    resumed.close()
+
+
 def test_load_pretrained_before_pretraining_is_a_clear_error(tiny_experiment, tmp_path: Path):
     config, _root = tiny_experiment
     paths = run_paths(config, 0, tmp_path)

@@ -107,3 +107,54 @@ def test_no_module_shares_a_name_with_a_public_function() -> None:
     for name, where in sb3_active._EXPORTS.items():
         if where.startswith("sb3_active.selection"):
             assert not inspect.ismodule(getattr(sb3_active, name)), name
+
+
+# --------------------------------------------------------------------- RuleSpec
+
+
+def test_rule_spec_normalises_once_and_round_trips() -> None:
+    from sb3_active.errors import SelectionError
+    from sb3_active.selection import RuleSpec
+
+    spec = RuleSpec("Active", {"window": 4})
+    assert spec.name == "active" and dict(spec.params) == {"window": 4}
+    with pytest.raises(TypeError):
+        spec.params["window"] = 5  # read-only: a spec cannot drift after it was checked
+    assert RuleSpec.from_dict(spec.to_dict()) == spec and spec.to_dict() == {"name": "active", "params": {"window": 4}}
+    assert repr(spec.build()) == repr(make_rule("ACTIVE", window=4)) == repr(make_rule(spec))
+    rule = make_rule("ucb", c=2.0)
+    assert RuleSpec.parse(rule) == RuleSpec("ucb", rule.get_params())
+    assert RuleSpec.parse(spec) is spec
+    with pytest.raises(SelectionError, match="unknown selection rule 'greedy'.*valid rules: .*active"):
+        RuleSpec("greedy")
+    with pytest.raises(SelectionError, match="no parameter.*eta.*valid parameters: window"):
+        RuleSpec("active", {"eta": 2})
+    with pytest.raises(SelectionError, match="window must be"):
+        RuleSpec.parse("active", {"window": 1})  # values: checked by building once
+    with pytest.raises(SelectionError, match="pass one"):
+        RuleSpec.parse(spec, {"window": 3})
+
+
+def test_a_rule_name_is_case_insensitive_in_yaml_as_in_python(tmp_path: Path) -> None:
+    from sb3_active.experiments.config import load_config
+    from sb3_active.selection import RuleSpec
+
+    config = load_config(_demo_yaml(tmp_path, "Active_Commit", "{evidence: 4}"))
+    assert config.rule == "active_commit" and config.rule_spec == RuleSpec("active_commit", {"evidence": 4})
+    assert config.to_dict()["rule"] == "active_commit" and config.rule_kwargs == {"evidence": 4}
+
+
+def test_active_o2o_takes_a_rule_spec_and_stores_it() -> None:
+    import gymnasium as gym
+
+    from sb3_active import ActiveO2O
+    from sb3_active.selection import RuleSpec
+    from stable_baselines3 import SAC
+
+    models = [SAC("MlpPolicy", gym.make("Pendulum-v1"), learning_starts=0, policy_kwargs={"net_arch": [8]})]
+    selector = ActiveO2O(models, env="Pendulum-v1", rule=RuleSpec("ucb", {"c": 2.0}), train_steps=10, eval_steps=10)
+    try:
+        assert selector.rule.name == "ucb" and selector.rule.get_params() == {"c": 2.0, "window": 3}
+        assert selector.config["rule"] == {"name": "ucb", "params": {"c": 2.0, "window": 3}}
+    finally:
+        selector.close()

@@ -63,7 +63,7 @@ from sb3_active.online.rundir import (
     resolved_path,
     stored_path,
 )
-from sb3_active.selection.rules import SelectionRule, make_rule
+from sb3_active.selection.rules import RuleSpec, SelectionRule
 from sb3_active.threads import learn_threads
 
 __all__ = ["ActiveO2O", "LineageError", "RunDirError", "record_curve_bank", "record_lineage"]
@@ -72,15 +72,19 @@ EnvLike = str | EnvSpec | EnvFactory
 
 
 def _build_rule(
-    rule: str | SelectionRule, window: int | None, rule_kwargs: Mapping[str, Any] | None
+    rule: str | RuleSpec | SelectionRule, window: int | None, rule_kwargs: Mapping[str, Any] | None
 ) -> SelectionRule:
+    """The run's one rule object: ``rule`` itself if it is an instance, else built once from its spec."""
     if rule_kwargs is not None and not isinstance(rule_kwargs, Mapping):
         raise LineageError(f"rule_kwargs must be a mapping of the rule's parameters, got {rule_kwargs!r}.")
     params = dict(rule_kwargs or {})
     if window is not None:
         params["window"] = window
-    try:  # the selection core builds and checks it (an instance: no params)
-        return make_rule(rule, **params)
+    try:  # the selection core normalises and checks it (a spec or an instance: no params beside it)
+        if isinstance(rule, SelectionRule) and not params:
+            RuleSpec.parse(rule)  # a registered rule: the run dir stores it by name and builds it on resume
+            return rule
+        return RuleSpec.parse(rule, params).build()
     except (TypeError, ValueError) as exc:  # SelectionError, or a builtin error of a rule's own constructor
         raise LineageError(f"rule={rule!r} with {params or 'no parameters'}: {exc} Fix: pass a valid rule name "
                            "and its parameters (sb3_active.selection.rules.RULES).") from None
@@ -135,7 +139,8 @@ class ActiveO2O:
         builds its own copy); ``None``: the env of the models' offline data
     :param eval_env: the evaluation env, same forms; ``None``: the training env with its reset seed
         fixed to ``fixed_reset_seed`` (the paper's downstream task: a deterministic policy's value is exact)
-    :param rule: selection rule name (``active``, ``ucb``, ``fta``, ``fts``, ``best``, ``random``) or instance
+    :param rule: selection rule: a name of ``sb3_active.selection.RULES`` (any case: ``active``, ``ucb``,
+        ``active_commit``, ``fta``, ``fts``, ``best``, ``random``, ...), a ``RuleSpec`` or a rule instance
     :param window: the forecast window ``w`` of ``active``/``ucb`` (``None``: the rule's default, 3)
     :param train_steps: fine-tuning transitions per iteration
     :param eval_steps: evaluation transitions per iteration (a policy's value: the mean return of the
@@ -177,7 +182,7 @@ class ActiveO2O:
         models: Sequence[BaseAlgorithm] | Mapping[str, BaseAlgorithm],
         env: EnvLike | None = None,
         eval_env: EnvLike | None = None,
-        rule: str | SelectionRule = "active",
+        rule: str | RuleSpec | SelectionRule = "active",
         window: int | None = None,
         train_steps: int = 4000,
         eval_steps: int = 1000,
@@ -221,7 +226,7 @@ class ActiveO2O:
             "names": names,
             "classes": [class_path(m) for m in items],
             "fingerprints": [policy_fingerprint(m) for m in items],
-            "rule": {"name": selection_rule.name, "params": selection_rule.get_params()},
+            "rule": RuleSpec.parse(selection_rule).to_dict(),
             "train_steps": train_steps,
             "eval_steps": int(eval_steps),
             "eval_episodes": eval_episodes,
@@ -405,7 +410,7 @@ class ActiveO2O:
         data = cls._offline_data_for(names, config["offline_datasets"], offline_data)
         check_offline_fingerprints(run_dir, config, offline_fingerprints(data), names)
         protocol = EvaluationProtocol(config["eval_steps"], config["eval_episodes"], config["deterministic"])
-        rule = make_rule(config["rule"]["name"], **config["rule"]["params"])
+        rule = RuleSpec.from_dict(config["rule"]).build()
         if keep_policies is not None:
             config["keep_policies"] = bool(keep_policies)
         lineages = cls._restore_lineages(run_dir, state, config, env_factory, eval_factory, protocol, data)
@@ -542,6 +547,11 @@ class ActiveO2O:
             "iteration": iteration,
             "path": str(self.manager.policy_file(lineage, iteration)),
         }
+
+    @property
+    def rule(self) -> SelectionRule:
+        """The selection rule this run uses (built once, when the run starts or resumes)."""
+        return self.manager.rule
 
     @property
     def ledger(self) -> Any:

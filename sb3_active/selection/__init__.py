@@ -6,7 +6,7 @@ dynamic-programming solver for known-distribution problems (:mod:`.known_distrib
 from sb3_active.selection.bank import CurveBank, Outcome, replay
 from sb3_active.selection.budget import OnlinePlan, check_budget, iterations_in_budget
 from sb3_active.selection.forecasting import Forecast, forecast, forecast_horizon
-from sb3_active.selection.rules import RULES, SelectionRule, make_rule, rule_parameters
+from sb3_active.selection.rules import RULES, RuleSpec, SelectionRule, make_rule, rule_parameters
 from sb3_active.selection.state import SelectionState
 
 __all__ = [
@@ -15,6 +15,7 @@ __all__ = [
     "Forecast",
     "OnlinePlan",
     "Outcome",
+    "RuleSpec",
     "SelectionRule",
     "SelectionState",
     "check_budget",

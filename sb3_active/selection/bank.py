@@ -30,7 +30,7 @@ import numpy as np
 
 from sb3_active.errors import RunDirError, SelectionError
 from sb3_active.selection.budget import check_budget
-from sb3_active.selection.rules import SelectionRule, make_rule
+from sb3_active.selection.rules import RuleSpec, SelectionRule, make_rule
 from sb3_active.selection.state import SelectionState
 from sb3_active.storage import read_json_file
 
@@ -321,7 +321,7 @@ class Outcome:
 
 
 def replay(
-    rule: SelectionRule | str,
+    rule: SelectionRule | RuleSpec | str,
     bank: CurveBank,
     n_iterations: int | None = None,
     seed: int = 0,

@@ -10,7 +10,7 @@ from typing import Any
 
 from sb3_active.errors import ConfigError
 from sb3_active.selection.budget import iterations_in_budget
-from sb3_active.selection.rules import SelectionRule, make_rule
+from sb3_active.selection.rules import RuleSpec, SelectionRule
 
 __all__ = ["CandidateSpec", "CollectRecipe", "DatasetSpec", "ExperimentConfig"]
 
@@ -120,6 +120,8 @@ class ExperimentConfig:
     + eval_cost)``, where an evaluation costs ``eval_steps``, or ``eval_episodes × eval_time_limit``
     when evaluating by episodes (what the live run charges at most).
 
+    :param rule_spec: the selection rule, ``rule`` and ``rule_kwargs`` normalised once by the loader (a run builds
+        it into a rule object once: ``stages.online.select``)
     :param eval_time_limit: the env's time limit in steps (Gymnasium's registry), read by the loader
         when ``eval_episodes`` is set; not a YAML key
     :param env_wrappers: the experiment's ``env_wrapper`` and ``frame_stack`` (or its candidates', which
@@ -136,8 +138,7 @@ class ExperimentConfig:
     budget: int
     train_steps: int
     eval_steps: int
-    rule: str
-    rule_kwargs: dict[str, Any] = field(default_factory=dict)
+    rule_spec: RuleSpec
     seeds: tuple[int, ...] = (0,)
     eval_episodes: int | None = None
     fixed_reset_seed: int | None = 0
@@ -165,9 +166,19 @@ class ExperimentConfig:
         upfront = len(self.candidates) * self.eval_cost if self.evaluate_pretrained else 0
         return iterations_in_budget(max(0, self.budget - upfront), self.train_steps, self.eval_cost)
 
+    @property
+    def rule(self) -> str:
+        """The rule's registered name (``rule:``, lower-cased)."""
+        return self.rule_spec.name
+
+    @property
+    def rule_kwargs(self) -> dict[str, Any]:
+        """The parameters the config gives the rule (``rule_kwargs:``; the others take the rule's defaults)."""
+        return dict(self.rule_spec.params)
+
     def selection_rule(self) -> SelectionRule:
-        """The selection rule, built by the selection core from ``rule`` and ``rule_kwargs``."""
-        return make_rule(self.rule, **self.rule_kwargs)
+        """A new rule object built from :attr:`rule_spec` (a run builds it once and passes it down)."""
+        return self.rule_spec.build()
 
     @property
     def candidate_names(self) -> list[str]:

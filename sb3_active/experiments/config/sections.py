@@ -14,7 +14,7 @@ from sb3_active.experiments.config.schema import CollectRecipe, DatasetSpec, Exp
 from sb3_active.experiments.config.validate import _Validator, device_problem
 from sb3_active.experiments.config.zoo_compat import parse_env_wrappers
 from sb3_active.selection.budget import check_budget
-from sb3_active.selection.rules import RULES, SelectionRule, make_rule, rule_parameters
+from sb3_active.selection.rules import RULES, RuleSpec, SelectionRule, rule_parameters
 
 _TOP_KEYS = {
     "env_id": "Gymnasium env id the dataset was collected on and the policies are fine-tuned on",
@@ -94,20 +94,22 @@ def _parse_dataset(v: _Validator, raw: Any) -> DatasetSpec:
     return DatasetSpec(id=dataset_id, collect=recipe, download=download)
 
 
-def _parse_rule(v: _Validator, raw: Mapping[str, Any]) -> tuple[str, dict[str, Any], SelectionRule]:
-    """``rule`` and ``rule_kwargs``, checked by the selection core (``selection.rules.make_rule``)."""
+def _parse_rule(v: _Validator, raw: Mapping[str, Any]) -> tuple[RuleSpec, SelectionRule]:
+    """``rule`` and ``rule_kwargs`` as one :class:`RuleSpec` (the name any case, as ``ActiveO2O(rule=...)`` takes
+    it), with the rule built once by the selection core to check the values (and the budget, by the caller)."""
     rule = v.string("rule", raw.get("rule", "active"))
-    if rule not in RULES:
+    if rule.lower() not in RULES:
         raise v.error("rule", f"unknown rule {rule!r}", ", ".join(sorted(RULES)))
     rule_kwargs = dict(v.mapping("rule_kwargs", raw.get("rule_kwargs") or {}))
     accepted = rule_parameters(rule)
     for k in rule_kwargs:
         if k not in accepted:
             raise v.error(f"rule_kwargs.{k}", f"not a parameter of rule '{rule}'", ", ".join(accepted) or "(none)")
+    spec = RuleSpec(rule, rule_kwargs)
     try:
-        return rule, rule_kwargs, make_rule(rule, **rule_kwargs)
+        return spec, spec.build()
     except (TypeError, ValueError) as exc:
-        raise v.error("rule_kwargs", f"rule '{rule}' refuses {rule_kwargs}: {exc}") from None
+        raise v.error("rule_kwargs", f"rule '{spec.name}' refuses {rule_kwargs}: {exc}") from None
 
 
 def _registered_time_limit(v: _Validator, env_id: str) -> int:
@@ -185,7 +187,7 @@ def _parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type])
     eval_episodes = raw.get("eval_episodes")
     if eval_episodes is not None:
         eval_episodes = v.integer("eval_episodes", eval_episodes, minimum=1)
-    rule, rule_kwargs, selection_rule = _parse_rule(v, raw)
+    rule_spec, selection_rule = _parse_rule(v, raw)
     seeds_raw = raw.get("seeds", [0])
     if isinstance(seeds_raw, int) and not isinstance(seeds_raw, bool):
         seeds_raw = [seeds_raw]
@@ -214,8 +216,7 @@ def _parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type])
         budget=budget,
         train_steps=train_steps,
         eval_steps=eval_steps,
-        rule=rule,
-        rule_kwargs=rule_kwargs,
+        rule_spec=rule_spec,
         seeds=seeds,
         eval_episodes=eval_episodes,
         fixed_reset_seed=fixed_reset_seed,

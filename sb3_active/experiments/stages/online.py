@@ -10,17 +10,19 @@ from sb3_active.experiments.config import ExperimentConfig, algorithm_registry, 
 from sb3_active.experiments.layout import ONLINE_KEYS, RunPaths, read_online_settings, write_json
 from sb3_active.experiments.stages.progress import _say
 from sb3_active.selection.budget import OnlinePlan
+from sb3_active.selection.rules import SelectionRule
 
 __all__ = ["load_pretrained", "online_plan", "select"]
 
 
-def online_plan(config: ExperimentConfig, data: Any) -> OnlinePlan:
+def online_plan(config: ExperimentConfig, data: Any, rule: SelectionRule | None = None) -> OnlinePlan:
     """The online stage's plan (N, the evaluation's cost bound), made exactly as the live run makes it.
 
     The evaluation's cost bound is the live run's (``EvaluationProtocol.cost_bound`` on the
     dataset's evaluation env: ``eval_steps``, or ``eval_episodes ×`` its time limit), and N is the
     selection core's (``selection.budget.OnlinePlan``), so a curve bank records the N the live run spends.
 
+    :param rule: the run's rule object (default: one built from ``config.rule_spec``)
     :raises BudgetError: the budget cannot pay for what the rule needs
     """
     from sb3_active.online.envs import dataset_env_factories
@@ -32,7 +34,7 @@ def online_plan(config: ExperimentConfig, data: Any) -> OnlinePlan:
     finally:
         eval_env.close()
     return OnlinePlan.make(
-        config.selection_rule(), len(config.candidates), config.budget, config.train_steps, eval_cost,
+        config.selection_rule() if rule is None else rule, len(config.candidates), config.budget, config.train_steps, eval_cost,
         evaluate_pretrained=config.evaluate_pretrained,
     )
 
@@ -63,14 +65,16 @@ def load_pretrained(config: ExperimentConfig, paths: RunPaths, data: Any, names:
     return models
 
 
-def _selector_kwargs(config: ExperimentConfig, seed: int, paths: RunPaths, data: Any) -> dict[str, Any]:
+def _selector_kwargs(
+    config: ExperimentConfig, seed: int, paths: RunPaths, data: Any, rule: SelectionRule
+) -> dict[str, Any]:
     from sb3_active.online.envs import dataset_env_factories
 
     train_env, eval_env = dataset_env_factories(data, config.fixed_reset_seed)
     return {
         "env": train_env,
         "eval_env": eval_env,
-        "rule": config.selection_rule(),
+        "rule": rule,
         "train_steps": config.train_steps,
         "eval_steps": config.eval_steps,
         "eval_episodes": config.eval_episodes,
@@ -120,8 +124,9 @@ def select(
     else:
         models = load_pretrained(config, paths, data)
         write_json(settings_file, settings)
-        selector = ActiveO2O(models, **_selector_kwargs(config, seed, paths, data))
-    plan = online_plan(config, data)
+        # the run's one rule object, built here from the config's spec (on resume: by ActiveO2O.load, from the run dir)
+        selector = ActiveO2O(models, **_selector_kwargs(config, seed, paths, data, config.selection_rule()))
+    plan = online_plan(config, data, selector.rule)
     _say(
         f"Online stage: rule '{config.rule}', budget {config.budget} transitions = "
         + (f"{plan.n_lineages} pretrained evaluations of {plan.eval_cost} + " if plan.evaluate_pretrained else "")

@@ -43,7 +43,7 @@ from sb3_active.selection.rules.ours import (
     pooled_noise,
 )
 from sb3_active.selection.rules.paper import ActiveRule, UCBRule, required_scale
-from sb3_active.selection.rules.registry import RULES, make_rule, rule_parameters
+from sb3_active.selection.rules.registry import RULES, RuleSpec, make_rule, rule_parameters
 
 __all__ = [
     "RULES",
@@ -58,6 +58,7 @@ __all__ = [
     "FineTuneAllRule",
     "FineTuneSingleRule",
     "RandomRule",
+    "RuleSpec",
     "SelectionRule",
     "SuccessiveHalvingRule",
     "UCBRule",

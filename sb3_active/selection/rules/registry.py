@@ -1,7 +1,11 @@
-"""Every rule by the name configs spell (``rule: active``), and building one from its name and parameters."""
+"""Every rule by the name configs spell (``rule: active``), the :class:`RuleSpec` (name + parameters) that configs
+and run dirs hold, and building a rule from it."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 from sb3_active.errors import SelectionError
@@ -22,7 +26,7 @@ from sb3_active.selection.rules.ours import (
 )
 from sb3_active.selection.rules.paper import ActiveRule, UCBRule
 
-__all__ = ["RULES", "make_rule", "rule_parameters"]
+__all__ = ["RULES", "RuleSpec", "make_rule", "rule_parameters"]
 
 #: Every rule by name, as configs spell it (``rule: active``).
 RULES: dict[str, type[SelectionRule]] = {
@@ -55,11 +59,77 @@ def rule_parameters(name: str) -> list[str]:
     return _init_params(RULES[key])
 
 
-def make_rule(name: str | SelectionRule, **params: Any) -> SelectionRule:
+@dataclass(frozen=True)
+class RuleSpec:
+    """A selection rule as a config and a run dir hold it: its registered name and its parameters.
+
+    Normalised once, on construction: the name is lower-cased and must be a key of :data:`RULES` (so ``Active``
+    and ``active`` are one rule everywhere: YAML, ``ActiveO2O`` and :func:`make_rule`), and every parameter must
+    be one the rule's constructor takes. The parameter *values* are the rule's own to check: :meth:`build` (or
+    :meth:`parse`, which builds once to check them) raises what its constructor raises.
+
+    :param name: a key of :data:`RULES`, any case
+    :param params: keyword arguments of the rule's constructor; the ones left out take the rule's defaults
+    :raises SelectionError: (a ``ValueError``) unknown name (lists the valid ones) or unknown parameter (lists the
+        rule's)
+    """
+
+    name: str
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str):
+            raise SelectionError(f"a selection rule's name must be a string, got {self.name!r}.")
+        if not isinstance(self.params, Mapping):
+            raise SelectionError(f"a selection rule's parameters must be a mapping, got {self.params!r}.")
+        key = self.name.lower()
+        valid = rule_parameters(key)
+        unknown = sorted(set(self.params) - set(valid))
+        if unknown:
+            raise SelectionError(
+                f"selection rule {key!r} has no parameter(s) {', '.join(map(str, unknown))}; "
+                f"valid parameters: {', '.join(valid) if valid else 'none'}."
+            )
+        object.__setattr__(self, "name", key)
+        object.__setattr__(self, "params", MappingProxyType(dict(self.params)))
+
+    @classmethod
+    def parse(cls, rule: str | RuleSpec | SelectionRule, params: Mapping[str, Any] | None = None) -> RuleSpec:
+        """The spec of ``rule`` (a name with ``params``, a spec, or a rule instance: its name and
+        ``get_params()``), with its parameter values checked by building it once.
+
+        :raises SelectionError: unknown name or parameter, parameters given beside a spec or an instance
+        :raises TypeError, ValueError: what the rule's constructor raises for a bad value
+        """
+        if isinstance(rule, (RuleSpec, SelectionRule)):
+            if params:
+                raise SelectionError(f"got the rule {rule!r} and parameters {sorted(params)}; pass one.")
+            if isinstance(rule, RuleSpec):
+                return rule
+            return cls(rule.name, rule.get_params())
+        spec = cls(rule, {} if params is None else params)
+        spec.build()
+        return spec
+
+    def build(self) -> SelectionRule:
+        """The rule object (:data:`RULES`\ [name](\*\*params))."""
+        return RULES[self.name](**self.params)
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"name": ..., "params": {...}}``, as a run dir's ``config.json`` stores it."""
+        return {"name": self.name, "params": dict(self.params)}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> RuleSpec:
+        """The inverse of :meth:`to_dict`."""
+        return cls(d["name"], d.get("params") or {})
+
+
+def make_rule(name: str | RuleSpec | SelectionRule, **params: Any) -> SelectionRule:
     """Build a rule by name, e.g. ``make_rule("active", window=5)``.
 
-    :param name: a key of :data:`RULES` (case-insensitive), or a rule instance (returned as is,
-        ``params`` must then be empty)
+    :param name: a key of :data:`RULES` (case-insensitive), a :class:`RuleSpec`, or a rule instance (returned as
+        is); ``params`` must be empty beside a spec or an instance
     :param params: the rule's parameters
     :raises ValueError: unknown name (lists the valid ones) or unknown parameter (lists the rule's)
     """
@@ -69,13 +139,8 @@ def make_rule(name: str | SelectionRule, **params: Any) -> SelectionRule:
                 f"make_rule got a rule instance {name!r} and parameters {sorted(params)}; pass one."
             )
         return name
-    key = str(name).lower()
-    valid = rule_parameters(name)
-    cls = RULES[key]
-    unknown = sorted(set(params) - set(valid))
-    if unknown:
-        raise SelectionError(
-            f"selection rule {key!r} has no parameter(s) {', '.join(unknown)}; "
-            f"valid parameters: {', '.join(valid) if valid else 'none'}."
-        )
-    return cls(**params)
+    if isinstance(name, RuleSpec):
+        if params:
+            raise SelectionError(f"make_rule got the spec {name!r} and parameters {sorted(params)}; pass one.")
+        return name.build()
+    return RuleSpec(name, params).build()
