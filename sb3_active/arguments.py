@@ -81,9 +81,9 @@ def env_id(text: str) -> str:
     """An argparse ``type``: an env id registered with Gymnasium (gymnasium-robotics' envs included)."""
     import gymnasium as gym
 
-    from sb3_active.data.envs import _register_robotics
+    from sb3_active.data.envs import register_robotics
 
-    _register_robotics()
+    register_robotics()
     try:
         gym.spec(text)
     except gym.error.Error as exc:

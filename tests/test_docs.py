@@ -109,3 +109,24 @@ def test_the_whole_experiments_of_a_page_load(page: Path, tmp_path: Path, monkey
         path.write_text(text, encoding="utf-8")
         config = load_config(path)
         assert config.candidates and config.n_iterations >= 1
+
+
+def test_every_name_the_documentation_imports_from_the_package_top_is_exported():
+    """``from sb3_active import X`` in any page (skipped blocks included) names an ``X`` of ``sb3_active.__all__``
+    that resolves: the top-level API the documentation teaches is the one the package exports."""
+    import ast
+
+    import sb3_active
+
+    imported: dict[str, str] = {}
+    for page in PAGES:
+        for block in blocks(page):
+            for node in ast.walk(ast.parse(block.code)):
+                if isinstance(node, ast.ImportFrom) and node.module == "sb3_active":
+                    for alias in node.names:
+                        imported.setdefault(alias.name, f"{page.name}:{block.line}")
+    assert {"ActiveO2O", "RuleSpec"} <= set(imported)  # the README's and docs/selection.md's examples
+    missing = {name: where for name, where in imported.items() if name not in sb3_active.__all__}
+    assert not missing, f"imported from sb3_active but not in its __all__: {missing}"
+    for name in imported:
+        assert getattr(sb3_active, name) is not None

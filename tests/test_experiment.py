@@ -135,7 +135,7 @@ def test_bank_records_the_n_of_the_live_run_when_evaluating_by_episodes(tiny_exp
     prepare_run_dir(config, paths, 0)
     pretrain_candidates(config, 0, paths, workers=0, progress_bar=False)
     bank = CurveBank.load(record_bank(config, 0, paths, data, workers=0, progress_bar=False))
-    live = ActiveO2O(load_pretrained(config, paths, data), **_selector_kwargs(config, 0, paths, data))
+    live = ActiveO2O(load_pretrained(config, paths, data), **_selector_kwargs(config, 0, paths, data, config.selection_rule()))
     try:
         assert bank.n_iterations == live.manager.plan(config.budget).n_iterations == config.n_iterations == 2
     finally:

@@ -146,10 +146,10 @@ def test_a_rule_name_is_case_insensitive_in_yaml_as_in_python(tmp_path: Path) ->
 
 def test_active_o2o_takes_a_rule_spec_and_stores_it() -> None:
     import gymnasium as gym
+    from stable_baselines3 import SAC
 
     from sb3_active import ActiveO2O
     from sb3_active.selection import RuleSpec
-    from stable_baselines3 import SAC
 
     models = [SAC("MlpPolicy", gym.make("Pendulum-v1"), learning_starts=0, policy_kwargs={"net_arch": [8]})]
     selector = ActiveO2O(models, env="Pendulum-v1", rule=RuleSpec("ucb", {"c": 2.0}), train_steps=10, eval_steps=10)

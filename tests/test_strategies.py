@@ -18,7 +18,7 @@ from sb3_active.selection.rules import (
     make_rule,
     pooled_noise,
 )
-from sb3_active.selection.rules.base import _first_argmax, _first_argmin
+from sb3_active.selection.rules.base import first_argmax, first_argmin
 from sb3_active.selection.state import SelectionState
 
 
@@ -216,11 +216,11 @@ def test_mathematically_equal_scores_tie_to_the_lowest_index() -> None:
     assert scores[0] != scores[1]  # the floating-point scores do differ
     assert scores[1] < scores[0]
     # ties within the relative tolerance go to the lowest index, everywhere
-    assert _first_argmin([1.0 + 1e-15, 1.0, 2.0]) == 0
-    assert _first_argmin([1.0, 1.0 - 1e-9]) == 1  # a real difference still counts
-    assert _first_argmin([math.inf, -math.inf, -math.inf]) == 1
-    assert _first_argmin([math.inf, math.inf]) == 0
-    assert _first_argmax([3.0, 3.0 + 1e-14, 1.0]) == 0
+    assert first_argmin([1.0 + 1e-15, 1.0, 2.0]) == 0
+    assert first_argmin([1.0, 1.0 - 1e-9]) == 1  # a real difference still counts
+    assert first_argmin([math.inf, -math.inf, -math.inf]) == 1
+    assert first_argmin([math.inf, math.inf]) == 0
+    assert first_argmax([3.0, 3.0 + 1e-14, 1.0]) == 0
 
 
 def test_rules_are_reproducible_from_the_seed() -> None:

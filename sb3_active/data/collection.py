@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sb3_active.data.envs import _register_robotics, needs_flattening
+from sb3_active.data.envs import needs_flattening, register_robotics
 from sb3_active.data.errors import DatasetError
 
 PolicySpec = str | os.PathLike | Callable[[np.ndarray], np.ndarray]
@@ -293,7 +293,7 @@ def collect(
     if (root / dataset_id).exists() and not dataset_exists(dataset_id):  # a half-written one (older versions)
         shutil.rmtree(root / dataset_id, ignore_errors=True)
 
-    _register_robotics()
+    register_robotics()
     make_kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     try:
         env = gym.make(env_id, **make_kwargs)

@@ -10,7 +10,7 @@ from gymnasium.envs.registration import EnvSpec
 from gymnasium.wrappers import FlattenObservation
 
 
-def _register_robotics() -> None:
+def register_robotics() -> None:
     """Make gymnasium-robotics' envs (PointMaze, ...) known to ``gym.make``."""
     import contextlib
     import io
@@ -66,7 +66,7 @@ def make_env(
     :param wrappers: ``(wrapper, kwargs)`` pairs, each applied as ``wrapper(env, **kwargs)``
         (an ``OfflineData``'s ``env_wrappers``, see ``sb3_active.data.wrap_offline_data``)
     """
-    _register_robotics()
+    register_robotics()
     if render_mode is not None:
         kwargs["render_mode"] = render_mode
     made = gym.make(env, **kwargs)

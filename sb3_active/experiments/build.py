@@ -8,10 +8,14 @@ from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
 from sb3_active.errors import ConfigError
-from sb3_active.experiments.config.algorithms import _SPECIAL_HYPERPARAMS, algorithm_registry
+from sb3_active.experiments.config.algorithms import SPECIAL_HYPERPARAMS, algorithm_registry
 from sb3_active.experiments.config.pyexpr import parse_policy_kwargs
 from sb3_active.experiments.config.schema import CandidateSpec
-from sb3_active.experiments.config.validate import _LINEAR, REPLAY_BUFFER_CLASSES, device_problem
+from sb3_active.experiments.config.validate import (
+    LINEAR_SCHEDULE_PATTERN,
+    REPLAY_BUFFER_CLASSES,
+    device_problem,
+)
 from sb3_active.experiments.config.zoo_compat import import_path
 
 if TYPE_CHECKING:
@@ -40,7 +44,7 @@ def resolve_hyperparams(hyperparams: Mapping[str, Any], action_dim: int | None =
     noise_type = hyperparams.get("noise_type")
     noise_std = hyperparams.get("noise_std")
     for key, value in hyperparams.items():
-        if key in _SPECIAL_HYPERPARAMS:
+        if key in SPECIAL_HYPERPARAMS:
             continue
         if key in ("policy_kwargs", "replay_buffer_kwargs") and isinstance(value, str):
             value = parse_policy_kwargs(value)
@@ -48,7 +52,7 @@ def resolve_hyperparams(hyperparams: Mapping[str, Any], action_dim: int | None =
             value = _resolve_replay_buffer_class(value)
         elif key == "train_freq" and isinstance(value, list):
             value = tuple(value)  # SB3's (frequency, unit), e.g. (1, "episode"); the zoo writes a list
-        elif isinstance(value, str) and (m := _LINEAR.match(value)):
+        elif isinstance(value, str) and (m := LINEAR_SCHEDULE_PATTERN.match(value)):
             value = LinearSchedule(float(m.group(1)), 0.0, 1.0)
         out[key] = value
     if noise_type == "normal":

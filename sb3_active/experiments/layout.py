@@ -231,7 +231,7 @@ def lock_seed_dir(paths: RunPaths, what: str = "sb3-active") -> Any:
     return lock_run_dir(paths.root, what)
 
 
-def _pretrain_view(spec: Any) -> Any:
+def pretrain_view(spec: Any) -> Any:
     """What of a candidate's spec decides its pretraining: all but its zoo ``callbacks`` (they run online only)."""
     if not isinstance(spec, dict):
         return spec
@@ -287,7 +287,7 @@ def prepare_run_dir(config: ExperimentConfig, paths: RunPaths, seed: int, data: 
             started = _started_candidates(config, paths)
             changed = [
                 c.name for c in config.candidates
-                if c.name in started and _pretrain_view(old_specs.get(c.name)) != _pretrain_view(c.to_dict())
+                if c.name in started and pretrain_view(old_specs.get(c.name)) != pretrain_view(c.to_dict())
             ]
             online_started = (paths.online / "config.json").exists()
             if (shared and started) or changed or online_started:

@@ -97,14 +97,14 @@ def build_declared_env(declaration: Mapping[str, Any]) -> gym.Env:
     """
     from gymnasium.envs.registration import EnvSpec
 
-    from sb3_active.data.envs import FixedResetSeed, _register_robotics
+    from sb3_active.data.envs import FixedResetSeed, register_robotics
     from sb3_active.errors import RunDirError
 
     if not isinstance(declaration, Mapping) or declaration.get("format") != ENV_DECLARATION:
         raise RunDirError(f"not an env declaration ({ENV_DECLARATION}): {str(declaration)[:200]}")
     spec_dict = dict(declaration["spec"])
     env_id = spec_dict.get("id")
-    _register_robotics()
+    register_robotics()
     registered = gym.registry.get(env_id)
     if registered is None:
         raise RunDirError(

@@ -22,7 +22,7 @@ def stock_algorithms() -> dict[str, type]:
     return {name: cls for name, cls in algorithm_registry().items() if not issubclass(cls, OfflineAlgorithm)}
 
 
-def _constructor_parameters(cls: type) -> dict[str, inspect.Parameter]:
+def constructor_parameters(cls: type) -> dict[str, inspect.Parameter]:
     params: dict[str, inspect.Parameter] = {}
     for klass in reversed(cls.__mro__):
         init = klass.__dict__.get("__init__")
@@ -43,11 +43,11 @@ def _constructor_parameters(cls: type) -> dict[str, inspect.Parameter]:
 
 
 #: keys of ``hyperparams``/``grid`` that are not constructor arguments (handled by ``build_model``)
-_SPECIAL_HYPERPARAMS = ("noise_type", "noise_std")
+SPECIAL_HYPERPARAMS = ("noise_type", "noise_std")
 
 
 #: constructor arguments the experiment sets itself
-_RESERVED_HYPERPARAMS = ("policy", "env", "seed", "tensorboard_log", "_init_setup_model")
+RESERVED_HYPERPARAMS = ("policy", "env", "seed", "tensorboard_log", "_init_setup_model")
 
 
 def hyperparameter_names(cls: type) -> list[str]:
@@ -60,5 +60,5 @@ def hyperparameter_names(cls: type) -> list[str]:
     return [
         name
         for name, p in inspect.signature(cls.__init__).parameters.items()
-        if name != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL) and name not in _RESERVED_HYPERPARAMS
+        if name != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL) and name not in RESERVED_HYPERPARAMS
     ]

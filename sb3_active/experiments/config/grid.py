@@ -8,16 +8,16 @@ import re
 from typing import Any
 
 from sb3_active.experiments.config.algorithms import (
-    _RESERVED_HYPERPARAMS,
-    _SPECIAL_HYPERPARAMS,
-    _constructor_parameters,
+    RESERVED_HYPERPARAMS,
+    SPECIAL_HYPERPARAMS,
+    constructor_parameters,
     hyperparameter_names,
 )
 from sb3_active.experiments.config.schema import CandidateSpec
-from sb3_active.experiments.config.validate import _check_hyperparam_value, _Validator
+from sb3_active.experiments.config.validate import Validator, check_hyperparam_value
 from sb3_active.experiments.config.zoo_compat import (
-    _ZOO_KEYS,
-    _map_zoo_keys,
+    ZOO_KEYS,
+    map_zoo_keys,
     parse_callbacks,
     parse_env_wrappers,
 )
@@ -26,7 +26,7 @@ _CANDIDATE_KEYS = ("algo", "policy", "hyperparams", "grid", "pretrain_steps", "n
 _MULTIPLIER = re.compile(r"^x([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)$")
 
 
-def _resolve_grid_value(v: _Validator, key: str, name: str, token: Any, params: dict[str, inspect.Parameter]) -> Any:
+def _resolve_grid_value(v: Validator, key: str, name: str, token: Any, params: dict[str, inspect.Parameter]) -> Any:
     """Turn a grid token (``default``, ``x0.5``, a value) into the hyperparameter value (``None`` = default)."""
     if token == "default":
         return None
@@ -49,8 +49,8 @@ def _format_token(value: Any) -> str:
     return str(value)
 
 
-def _expand_candidates(
-    v: _Validator,
+def expand_candidates(
+    v: Validator,
     raw: Any,
     default_pretrain_steps: int | None,
     registry: dict[str, type],
@@ -115,18 +115,18 @@ def _expand_candidates(
         for algo in algos:
             algo = algo.lower()
             cls = registry[algo]
-            params = _constructor_parameters(cls)
-            allowed = sorted(hyperparameter_names(cls) + list(_SPECIAL_HYPERPARAMS))
+            params = constructor_parameters(cls)
+            allowed = sorted(hyperparameter_names(cls) + list(SPECIAL_HYPERPARAMS))
             members = [m for g in grid_names for m in axis_members[g]]
             if len(set(members)) != len(members):
                 raise v.error(f"{ekey}.grid", f"a hyperparameter appears on two axes: {grid_names}")
             for member in members:
-                if member in _ZOO_KEYS:
+                if member in ZOO_KEYS:
                     raise v.error(f"{ekey}.grid.{member}", f"'{member}' cannot vary on a grid; set it in hyperparams")
-            algo_fixed = _map_zoo_keys(v, ekey, fixed, cls, algo)
+            algo_fixed = map_zoo_keys(v, ekey, fixed, cls, algo)
             for hname in list(algo_fixed) + members:
                 section = "hyperparams" if hname in algo_fixed else "grid"
-                if hname in _RESERVED_HYPERPARAMS:
+                if hname in RESERVED_HYPERPARAMS:
                     raise v.error(
                         f"{ekey}.{section}.{hname}",
                         f"'{hname}' is set by the experiment (seeds: top-level 'seeds'; logs: the run dir)",
@@ -135,10 +135,10 @@ def _expand_candidates(
                     raise v.error(
                         f"{ekey}.{section}.{hname}",
                         f"not a hyperparameter of {algo}",
-                        ", ".join(allowed) + " (and the rl-zoo keys " + ", ".join(_ZOO_KEYS) + ")",
+                        ", ".join(allowed) + " (and the rl-zoo keys " + ", ".join(ZOO_KEYS) + ")",
                     )
             base = {
-                k: _check_hyperparam_value(v, f"{ekey}.hyperparams.{k}", k, val, cls) for k, val in algo_fixed.items()
+                k: check_hyperparam_value(v, f"{ekey}.hyperparams.{k}", k, val, cls) for k, val in algo_fixed.items()
             }
             for combo in itertools.product(*(grid[g] for g in grid_names)):
                 hyper = dict(base)
@@ -149,7 +149,7 @@ def _expand_candidates(
                     for member in axis_members[gname]:
                         value = _resolve_grid_value(v, gkey, member, token, params)
                         if value is not None:
-                            hyper[member] = _check_hyperparam_value(v, gkey, member, value, cls)
+                            hyper[member] = check_hyperparam_value(v, gkey, member, value, cls)
                 name = prefix or algo
                 if point:
                     name += "-" + "-".join(f"{g}={_format_token(t)}" for g, t in point.items())

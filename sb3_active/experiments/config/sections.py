@@ -8,10 +8,10 @@ from typing import Any
 
 from sb3_active.errors import BudgetError, ConfigError
 from sb3_active.experiments.config.algorithms import stock_algorithms
-from sb3_active.experiments.config.grid import _expand_candidates
+from sb3_active.experiments.config.grid import expand_candidates
 from sb3_active.experiments.config.pyexpr import parse_policy_kwargs
 from sb3_active.experiments.config.schema import CollectRecipe, DatasetSpec, ExperimentConfig
-from sb3_active.experiments.config.validate import _Validator, device_problem
+from sb3_active.experiments.config.validate import Validator, device_problem
 from sb3_active.experiments.config.zoo_compat import parse_env_wrappers
 from sb3_active.selection.budget import check_budget
 from sb3_active.selection.rules import RULES, RuleSpec, SelectionRule, rule_parameters
@@ -40,7 +40,7 @@ _COLLECT_KEYS = ("policy", "n_steps", "seed", "deterministic", "action_noise", "
 _TRAIN_KEYS = ("algo", "steps", "hyperparams")
 
 
-def _parse_dataset(v: _Validator, raw: Any) -> DatasetSpec:
+def _parse_dataset(v: Validator, raw: Any) -> DatasetSpec:
     if isinstance(raw, str):
         return DatasetSpec(id=v.string("dataset", raw))
     raw = v.mapping("dataset", raw)
@@ -94,7 +94,7 @@ def _parse_dataset(v: _Validator, raw: Any) -> DatasetSpec:
     return DatasetSpec(id=dataset_id, collect=recipe, download=download)
 
 
-def _parse_rule(v: _Validator, raw: Mapping[str, Any]) -> tuple[RuleSpec, SelectionRule]:
+def _parse_rule(v: Validator, raw: Mapping[str, Any]) -> tuple[RuleSpec, SelectionRule]:
     """``rule`` and ``rule_kwargs`` as one :class:`RuleSpec` (the name any case, as ``ActiveO2O(rule=...)`` takes
     it), with the rule built once by the selection core to check the values (and the budget, by the caller)."""
     rule = v.string("rule", raw.get("rule", "active"))
@@ -112,13 +112,13 @@ def _parse_rule(v: _Validator, raw: Mapping[str, Any]) -> tuple[RuleSpec, Select
         raise v.error("rule_kwargs", f"rule '{spec.name}' refuses {rule_kwargs}: {exc}") from None
 
 
-def _registered_time_limit(v: _Validator, env_id: str) -> int:
+def _registered_time_limit(v: Validator, env_id: str) -> int:
     """The time limit of ``env_id`` in Gymnasium's registry (the cost bound of an evaluation by episodes)."""
     import gymnasium as gym
 
-    from sb3_active.data.envs import _register_robotics
+    from sb3_active.data.envs import register_robotics
 
-    _register_robotics()  # PointMaze & co. are registered on import of gymnasium-robotics
+    register_robotics()  # PointMaze & co. are registered on import of gymnasium-robotics
     try:
         limit = gym.spec(env_id).max_episode_steps
     except gym.error.Error as exc:
@@ -133,7 +133,7 @@ def _registered_time_limit(v: _Validator, env_id: str) -> int:
 
 
 def _experiment_env_wrappers(
-    v: _Validator, raw: Mapping[str, Any], entry_wrappers: list[tuple[str, tuple[dict[str, Any], ...]]], n_entries: int
+    v: Validator, raw: Mapping[str, Any], entry_wrappers: list[tuple[str, tuple[dict[str, Any], ...]]], n_entries: int
 ) -> tuple[dict[str, Any], ...]:
     """The one set of env wrappers of an experiment: its own ``env_wrapper``/``frame_stack``, or its entries'.
 
@@ -167,8 +167,8 @@ def _experiment_env_wrappers(
     return reference
 
 
-def _parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type]) -> ExperimentConfig:
-    v = _Validator(path, name)
+def parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type]) -> ExperimentConfig:
+    v = Validator(path, name)
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{path}: experiment '{name}' must be a mapping of keys, got {type(raw).__name__}")
     v.unknown_keys("", raw, list(_TOP_KEYS))
@@ -179,7 +179,7 @@ def _parse_experiment(path: str, name: str, raw: Any, registry: dict[str, type])
     dataset = _parse_dataset(v, raw["dataset"])
     default_pretrain = raw.get("pretrain_steps")
     entry_wrappers: list[tuple[str, tuple[dict[str, Any], ...]]] = []
-    candidates = _expand_candidates(v, raw["candidates"], default_pretrain, registry, entry_wrappers)
+    candidates = expand_candidates(v, raw["candidates"], default_pretrain, registry, entry_wrappers)
     env_wrappers = _experiment_env_wrappers(v, raw, entry_wrappers, len(raw["candidates"]))
     budget = v.integer("budget", raw["budget"], minimum=1)
     train_steps = v.integer("train_steps", raw["train_steps"], minimum=1)

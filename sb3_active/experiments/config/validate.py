@@ -26,7 +26,7 @@ REPLAY_BUFFER_CLASSES: dict[str, str] = {
 }
 
 
-_LINEAR = re.compile(r"^lin_([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)$")
+LINEAR_SCHEDULE_PATTERN = re.compile(r"^lin_([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)$")
 
 
 #: the largest seed numpy's ``np.random.seed`` (and so SB3's ``set_random_seed``) takes
@@ -58,7 +58,7 @@ def device_problem(device: str) -> str | None:
     return None
 
 
-class _Validator:
+class Validator:
     def __init__(self, path: str, experiment: str) -> None:
         self.path = path
         self.experiment = experiment
@@ -123,7 +123,7 @@ class _Validator:
         return value
 
 
-def _check_hyperparam_value(v: _Validator, key: str, name: str, value: Any, cls: type) -> Any:
+def check_hyperparam_value(v: Validator, key: str, name: str, value: Any, cls: type) -> Any:
     """Check one fixed hyperparameter value; returns the (JSON-able) value to keep."""
     if name == "policy_kwargs":
         if isinstance(value, str):
@@ -179,10 +179,10 @@ def _check_hyperparam_value(v: _Validator, key: str, name: str, value: Any, cls:
             raise v.error(key, "replay_buffer_kwargs must be a string like \"dict(n_sampled_goal=4)\" or a mapping")
         return value
     if isinstance(value, str) and value.startswith("lin_"):
-        if not _LINEAR.match(value):
+        if not LINEAR_SCHEDULE_PATTERN.match(value):
             raise v.error(key, f"bad linear schedule {value!r}", "lin_<number>, e.g. lin_3e-4")
         if name in _VALUE_RANGES:
-            _check_range(v, key, name, float(_LINEAR.match(value).group(1)))
+            _check_range(v, key, name, float(LINEAR_SCHEDULE_PATTERN.match(value).group(1)))
         return value
     if name in _VALUE_RANGES:
         _check_range(v, key, name, value)
@@ -210,7 +210,7 @@ _VALUE_RANGES: dict[str, tuple[str, float | None, float | None, bool, bool, tupl
 }
 
 
-def _check_range(v: _Validator, key: str, name: str, value: Any) -> None:
+def _check_range(v: Validator, key: str, name: str, value: Any) -> None:
     """Refuse a value outside the range its hyperparameter can take (``gamma: 5``, ``batch_size: -32``)."""
     kind, low, high, low_in, high_in, words = _VALUE_RANGES[name]
     if isinstance(value, str) and any(value == w or value.startswith(f"{w}_") for w in words):

@@ -13,7 +13,7 @@ import yaml
 from sb3_active.errors import ConfigError
 from sb3_active.experiments.config.algorithms import algorithm_registry
 from sb3_active.experiments.config.schema import ExperimentConfig
-from sb3_active.experiments.config.sections import _parse_experiment
+from sb3_active.experiments.config.sections import parse_experiment
 
 __all__ = ["load_config", "load_configs"]
 
@@ -84,7 +84,7 @@ def load_configs(path: str | os.PathLike[str]) -> dict[str, ExperimentConfig]:
     path = str(path)
     raw = _read_yaml(path)
     registry = algorithm_registry()
-    return {str(name): _parse_experiment(path, str(name), body, registry) for name, body in raw.items()}
+    return {str(name): parse_experiment(path, str(name), body, registry) for name, body in raw.items()}
 
 
 def load_config(path: str | os.PathLike[str], name: str | None = None) -> ExperimentConfig:
@@ -101,4 +101,4 @@ def load_config(path: str | os.PathLike[str], name: str | None = None) -> Experi
         name = names[0]
     if name not in names:
         raise ConfigError(f"{path}: no experiment '{name}'. Allowed: {', '.join(names)}")
-    return _parse_experiment(path, name, raw[name], algorithm_registry())
+    return parse_experiment(path, name, raw[name], algorithm_registry())

@@ -13,7 +13,7 @@ from typing import Any
 from sb3_active.experiments.config.algorithms import hyperparameter_names
 from sb3_active.experiments.config.pyexpr import parse_policy_kwargs
 from sb3_active.experiments.config.schema import CandidateSpec
-from sb3_active.experiments.config.validate import _Validator
+from sb3_active.experiments.config.validate import Validator
 
 __all__ = [
     "FRAME_STACK_CLASS",
@@ -28,8 +28,8 @@ __all__ = [
 
 #: rl-baselines3-zoo keys of a ``hyperparams/*.yml`` entry that are not constructor arguments: accepted in a
 #: candidate's ``hyperparams`` so a zoo entry can be pasted unchanged, and mapped (or refused) by
-#: ``_map_zoo_keys`` at load time
-_ZOO_KEYS = ("policy", "n_timesteps", "normalize", "n_envs", "env_wrapper", "vec_env_wrapper", "frame_stack",
+#: ``map_zoo_keys`` at load time
+ZOO_KEYS = ("policy", "n_timesteps", "normalize", "n_envs", "env_wrapper", "vec_env_wrapper", "frame_stack",
              "callback")
 
 
@@ -50,7 +50,7 @@ def import_path(path: str) -> Any:
     return getattr(importlib.import_module(module), attr)
 
 
-def _import_object(v: _Validator, key: str, path: Any) -> Any:
+def _import_object(v: Validator, key: str, path: Any) -> Any:
     """:func:`import_path`, each failure a ``ConfigError`` naming the key and the fix."""
     path = v.string(key, path)
     module, _, attr = path.rpartition(".")
@@ -66,7 +66,7 @@ def _import_object(v: _Validator, key: str, path: Any) -> Any:
         raise v.error(key, f"module '{module}' has no attribute '{attr}'") from None
 
 
-def _zoo_class_list(v: _Validator, key: str, value: Any) -> list[tuple[str, str, dict[str, Any]]]:
+def _zoo_class_list(v: Validator, key: str, value: Any) -> list[tuple[str, str, dict[str, Any]]]:
     """rl-zoo's syntax for wrappers and callbacks -> ``[(key, "module.Class", kwargs), ...]``.
 
     As the zoo's ``get_wrapper_class`` / ``get_callback_list`` read it: one ``"module.Class"``, a
@@ -92,7 +92,7 @@ def _zoo_class_list(v: _Validator, key: str, value: Any) -> list[tuple[str, str,
     return out
 
 
-def _check_kwargs(v: _Validator, key: str, target: Any, kwargs: Mapping[str, Any], leading: int) -> None:
+def _check_kwargs(v: Validator, key: str, target: Any, kwargs: Mapping[str, Any], leading: int) -> None:
     """``kwargs`` must fit ``target``'s signature (after ``leading`` positional arguments, e.g. the env)."""
     try:
         signature = inspect.signature(target)
@@ -104,7 +104,7 @@ def _check_kwargs(v: _Validator, key: str, target: Any, kwargs: Mapping[str, Any
         raise v.error(key, f"arguments {dict(kwargs)} do not fit {getattr(target, '__name__', target)}: {exc}") from None
 
 
-def parse_env_wrappers(v: _Validator, key: str, env_wrapper: Any, frame_stack: Any) -> tuple[dict[str, Any], ...]:
+def parse_env_wrappers(v: Validator, key: str, env_wrapper: Any, frame_stack: Any) -> tuple[dict[str, Any], ...]:
     """rl-zoo's ``env_wrapper`` and ``frame_stack`` -> ``({"class", "kwargs"}, ...)``, innermost first.
 
     ``env_wrapper`` entries are ``gym.Wrapper`` classes (or callables ``f(env, **kwargs) -> env``),
@@ -137,7 +137,7 @@ def resolve_env_wrappers(entries: Any) -> list[tuple[Any, dict[str, Any]]]:
     return [(import_path(entry["class"]), dict(entry["kwargs"])) for entry in entries or ()]
 
 
-def parse_callbacks(v: _Validator, key: str, value: Any) -> tuple[dict[str, Any], ...]:
+def parse_callbacks(v: Validator, key: str, value: Any) -> tuple[dict[str, Any], ...]:
     """rl-zoo's ``callback`` key -> ``({"class", "kwargs"}, ...)``, each built once here to check it.
 
     Every entry must be an SB3 ``BaseCallback`` subclass; one that steps an env of its own
@@ -173,8 +173,8 @@ def build_callbacks(spec: CandidateSpec) -> list[Any]:
 _NORMALIZE_KEYS = ("norm_obs", "norm_reward", "gamma", "clip_obs", "clip_reward", "epsilon", "training")
 
 
-def _map_zoo_keys(
-    v: _Validator, ekey: str, fixed: Mapping[str, Any], cls: type, algo: str
+def map_zoo_keys(
+    v: Validator, ekey: str, fixed: Mapping[str, Any], cls: type, algo: str
 ) -> dict[str, Any]:
     """Map the rl-baselines3-zoo keys of a pasted ``hyperparams/*.yml`` entry to what they mean here.
 
@@ -229,7 +229,7 @@ def _map_zoo_keys(
 
 
 def _map_normalize(
-    v: _Validator, key: str, value: Any, cls: type, algo: str, fixed: Mapping[str, Any]
+    v: Validator, key: str, value: Any, cls: type, algo: str, fixed: Mapping[str, Any]
 ) -> dict[str, Any]:
     """The zoo's ``normalize`` (``True``, a ``VecNormalize`` kwargs string or mapping) -> ``normalize_observations``."""
     if isinstance(value, str):

@@ -13,10 +13,10 @@ from typing import Any
 from sb3_active.experiments.config import CandidateSpec, ExperimentConfig, algorithm_registry, build_callbacks
 from sb3_active.experiments.layout import RunPaths, write_json
 from sb3_active.experiments.parallel import Job
-from sb3_active.experiments.stages.dataset import _dataset_ref, _load_job_data
+from sb3_active.experiments.stages.dataset import dataset_ref, load_job_data
 from sb3_active.experiments.stages.jobs import run_stage_jobs
 from sb3_active.experiments.stages.online import load_pretrained, online_plan
-from sb3_active.experiments.stages.progress import _progress_callback, _say
+from sb3_active.experiments.stages.progress import progress_callback, say
 
 __all__ = ["record_bank", "record_lineage_job"]
 
@@ -44,12 +44,12 @@ def record_lineage_job(
     from sb3_active.online.recording import record_lineage
 
     candidate = CandidateSpec.from_dict(spec)
-    data = _load_job_data(config["dataset"]["id"], config.get("env_wrappers"))
+    data = load_job_data(config["dataset"]["id"], config.get("env_wrappers"))
     cls = algorithm_registry()[candidate.algo]
     env = data.make_env(eval=False, fixed_reset_seed=config["fixed_reset_seed"])
     model = cls.load(model_path, env=env, device=config["device"])
     set_offline_data(model, data)
-    callback = _progress_callback(progress, n_iterations * config["train_steps"])
+    callback = progress_callback(progress, n_iterations * config["train_steps"])
     # the candidate's zoo callbacks, one fresh set for its lineage, as live; save paths under
     # <path>/bank/<lineage>, so a curve bank never overwrites the live run's files (<path>/<lineage>)
     where = os.path.join("bank", safe_dirname(index, candidate.name))
@@ -128,7 +128,7 @@ def record_bank(
             if not isinstance(rec["values"], list) or not all(isinstance(v, int | float) for v in rec["values"]):
                 raise RunDirError(f"'{out}' holds non-numeric values")
         except RunDirError as exc:
-            _say(f"{exc} It is recorded again.")
+            say(f"{exc} It is recorded again.")
             rec = {}
         same = (rec.get("name"), rec.get("n_iterations"), rec.get("seed"), rec.get("true_eval_episodes"))
         return rec if same == (candidate.name, n, seed, true_eval_episodes) else None
@@ -142,7 +142,7 @@ def record_bank(
                 "spec": candidate.to_dict(),
                 "index": i,
                 "model_path": str(paths.model_path(candidate.name).resolve()),
-                "config": {**config.to_dict(), "dataset": {**config.dataset.to_dict(), "id": _dataset_ref(config)}},
+                "config": {**config.to_dict(), "dataset": {**config.dataset.to_dict(), "id": dataset_ref(config)}},
                 "seed": int(seed),
                 "n_iterations": n,
                 "out_path": str(out_path(i).resolve()),
@@ -160,7 +160,7 @@ def record_bank(
         finished=finished,
         make_job=make_job,
         commit=commit,
-        announce=lambda n_jobs: _say(
+        announce=lambda n_jobs: say(
             f"Recording {n_jobs} of {len(config.candidates)} lineages for {n} iterations on backend '{backend}'"
         ),
         desc=lambda n_jobs: f"curve bank, {n_jobs} lineages",
@@ -212,7 +212,7 @@ def _bank_pseudo_value(config: ExperimentConfig, seed: int, paths: RunPaths, dat
         try:  # an unreadable record is measured again (outside the budget)
             record = read_json_file(path, "the measured v_R", numbers=("value",))
         except RunDirError as exc:
-            _say(f"{exc} v_R is measured again.")
+            say(f"{exc} v_R is measured again.")
             continue
         if isinstance(record, dict) and record.get("episodes") == 10 and record.get("seed") == seed:
             return float(record["value"])

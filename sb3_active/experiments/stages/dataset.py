@@ -11,7 +11,7 @@ from typing import Any
 
 from sb3_active.errors import ExperimentError
 from sb3_active.experiments.config import ExperimentConfig, resolve_env_wrappers
-from sb3_active.experiments.stages.progress import _say
+from sb3_active.experiments.stages.progress import say
 
 __all__ = ["ensure_dataset", "wrapped_data"]
 
@@ -31,7 +31,7 @@ def _train_behavior_policy(config: ExperimentConfig, path: Path, progress_bar: b
     act_dim = int(env.action_space.shape[0])
     env.close()
     kwargs = resolve_hyperparams(recipe.train["hyperparams"], act_dim)
-    _say(f"Training a {recipe.train['algo']} behaviour policy on {config.env_id} for {recipe.train['steps']} steps")
+    say(f"Training a {recipe.train['algo']} behaviour policy on {config.env_id} for {recipe.train['steps']} steps")
     saved = train_behavior_policy(
         config.env_id,
         path.parent,
@@ -69,7 +69,7 @@ def ensure_dataset(
     if not is_path and not dataset_exists(spec.id) and not spec.download:
         # one collector per dataset id: a second process (another seed folder, another experiment on the same
         # id) waits here, then finds the dataset the first one wrote
-        with lock_dataset(spec.id, get_dataset_path(), on_wait=lambda holder: _say(
+        with lock_dataset(spec.id, get_dataset_path(), on_wait=lambda holder: say(
             f"Dataset '{spec.id}' is being collected by {holder}: waiting for it"
         )):
             if not dataset_exists(spec.id):
@@ -124,7 +124,7 @@ def _collect_dataset(
                 "--behavior-policy PATH to an SB3 checkpoint .zip."
             )
         policy = expanded
-    _say(f"Dataset '{spec.id}' is missing: collecting {n_steps} transitions on {config.env_id} with {policy}")
+    say(f"Dataset '{spec.id}' is missing: collecting {n_steps} transitions on {config.env_id} with {policy}")
     collect(
         config.env_id,
         policy=policy,
@@ -160,13 +160,13 @@ def wrapped_data(data: Any, env_wrappers: Any) -> Any:
     return wrappings[key]
 
 
-def _load_job_data(dataset_id: str, env_wrappers: Any) -> Any:
+def load_job_data(dataset_id: str, env_wrappers: Any) -> Any:
     """What a job (a worker process) learns from: the dataset, through the experiment's env wrappers."""
     from sb3_active.data import load_dataset
 
     return wrapped_data(load_dataset(dataset_id), env_wrappers)
 
 
-def _dataset_ref(config: ExperimentConfig) -> str:
+def dataset_ref(config: ExperimentConfig) -> str:
     """The dataset id a job loads: a Minari id as is, a local path made absolute (jobs may run elsewhere)."""
     return os.path.abspath(config.dataset.id) if os.path.exists(config.dataset.id) else config.dataset.id

@@ -12,7 +12,7 @@ from collections.abc import Callable
 from typing import Any
 
 from sb3_active.experiments.parallel import Job, run_jobs
-from sb3_active.experiments.stages.progress import _progress
+from sb3_active.experiments.stages.progress import stage_progress_bar
 
 __all__ = ["run_stage_jobs"]
 
@@ -91,7 +91,7 @@ def _run_jobs_with_bar(
 
     ``on_result(j, result)`` stores job ``j``'s result and returns the name the bar shows as the last one done.
     """
-    bar = _progress(total, desc, "step", progress_bar)
+    bar = stage_progress_bar(total, desc, "step", progress_bar)
     n_done = 0
 
     def finished(j: int, result: dict[str, Any]) -> None:

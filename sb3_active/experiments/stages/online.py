@@ -8,7 +8,7 @@ from typing import Any
 from sb3_active.errors import ExperimentError
 from sb3_active.experiments.config import ExperimentConfig, algorithm_registry, build_callbacks
 from sb3_active.experiments.layout import ONLINE_KEYS, RunPaths, read_online_settings, write_json
-from sb3_active.experiments.stages.progress import _say
+from sb3_active.experiments.stages.progress import say
 from sb3_active.selection.budget import OnlinePlan
 from sb3_active.selection.rules import SelectionRule
 
@@ -120,14 +120,14 @@ def select(
             str(paths.online), env=train_env, eval_env=eval_env, offline_data=data,
             tensorboard_log=str(paths.tensorboard / "online"),  # where the seed folder is now
         )
-        _say(f"Resuming the online stage in {paths.online}")
+        say(f"Resuming the online stage in {paths.online}")
     else:
         models = load_pretrained(config, paths, data)
         write_json(settings_file, settings)
         # the run's one rule object, built here from the config's spec (on resume: by ActiveO2O.load, from the run dir)
         selector = ActiveO2O(models, **_selector_kwargs(config, seed, paths, data, config.selection_rule()))
     plan = online_plan(config, data, selector.rule)
-    _say(
+    say(
         f"Online stage: rule '{config.rule}', budget {config.budget} transitions = "
         + (f"{plan.n_lineages} pretrained evaluations of {plan.eval_cost} + " if plan.evaluate_pretrained else "")
         + f"{plan.n_iterations} iterations of {plan.train_steps} train + {plan.eval_cost} eval"

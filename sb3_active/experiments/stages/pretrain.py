@@ -10,12 +10,12 @@ from typing import Any
 from sb3_active.errors import ExperimentError
 from sb3_active.experiments.build import build_model
 from sb3_active.experiments.config import CandidateSpec, ExperimentConfig
-from sb3_active.experiments.layout import RunPaths, _pretrain_view, read_candidate, write_json
+from sb3_active.experiments.layout import RunPaths, pretrain_view, read_candidate, write_json
 from sb3_active.experiments.parallel import Job
-from sb3_active.experiments.stages.dataset import _dataset_ref, _load_job_data
+from sb3_active.experiments.stages.dataset import dataset_ref, load_job_data
 from sb3_active.experiments.stages.jobs import run_stage_jobs
 from sb3_active.experiments.stages.online import online_plan
-from sb3_active.experiments.stages.progress import _progress_callback, _say
+from sb3_active.experiments.stages.progress import progress_callback, say
 
 __all__ = ["pretrain_candidate", "pretrain_candidates"]
 
@@ -48,11 +48,11 @@ def pretrain_candidate(
     from sb3_active.storage import atomic_write
 
     candidate = CandidateSpec.from_dict(spec)
-    data = _load_job_data(dataset_id, env_wrappers)
+    data = load_job_data(dataset_id, env_wrappers)
     env = data.make_env(eval=False)
     model = build_model(candidate, env, seed=seed, tensorboard_log=tensorboard_log, device=device)
     start = time.perf_counter()
-    callback = _progress_callback(progress, candidate.pretrain_steps)
+    callback = progress_callback(progress, candidate.pretrain_steps)
     scheduled = any(callable(getattr(model, key, None)) for key in _LEARNING_RATE_KEYS)
     schedule_steps = candidate.pretrain_steps + int(fine_tune_horizon) if scheduled else None
     pretrain(model, data, candidate.pretrain_steps, callback=callback, progress_bar=False,
@@ -97,7 +97,7 @@ def _pretrained(paths: RunPaths, name: str) -> bool:
         if not isinstance(record, dict) or "spec" not in record or "summary" not in record:
             raise RunDirError(f"'{info}' is not a candidate record")
     except RunDirError as exc:
-        _say(f"Candidate '{name}': {exc} It is pretrained again.")
+        say(f"Candidate '{name}': {exc} It is pretrained again.")
         return False
     return True
 
@@ -126,7 +126,7 @@ def pretrain_candidates(
         if not _pretrained(paths, candidate.name):
             return None
         info = read_candidate(paths, candidate.name)
-        if _pretrain_view(info.get("spec")) != _pretrain_view(candidate.to_dict()):
+        if pretrain_view(info.get("spec")) != pretrain_view(candidate.to_dict()):
             raise ExperimentError(
                 f"{info_path} was pretrained with another spec than candidate '{candidate.name}' of "
                 f"{config.path}. Fix: use another --run-dir or delete {paths.candidate_dir(candidate.name)}."
@@ -138,14 +138,14 @@ def pretrain_candidates(
         candidate = config.candidates[i]
         if fine_tune_horizon is None:
             if data is None:
-                data = _load_job_data(_dataset_ref(config), config.env_wrappers)
+                data = load_job_data(dataset_ref(config), config.env_wrappers)
             fine_tune_horizon = online_plan(config, data).n_iterations * config.train_steps
         job = Job(
             name=f"pretrain {candidate.name}",
             function=pretrain_candidate,
             kwargs={
                 "spec": candidate.to_dict(),
-                "dataset_id": _dataset_ref(config),
+                "dataset_id": dataset_ref(config),
                 "seed": config.candidate_seed(seed, i),
                 "model_path": str(paths.model_path(candidate.name).resolve()),
                 "tensorboard_log": str((paths.tensorboard / "pretrain" / candidate.name).resolve()),
@@ -165,7 +165,7 @@ def pretrain_candidates(
 
     def announce(n_jobs: int) -> None:
         done = len(config.candidates) - n_jobs
-        _say(
+        say(
             f"Pretraining {n_jobs} of {len(config.candidates)} candidates"
             + (f" ({done} already pretrained in {paths.candidates})" if done else "")
             + (f" on backend '{backend}'" if n_jobs else "")

@@ -8,11 +8,11 @@ from collections.abc import Callable
 from typing import Any
 
 
-def _say(message: str) -> None:
+def say(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-def _progress_callback(progress: Callable[[int], None] | None, total: int) -> Any:
+def progress_callback(progress: Callable[[int], None] | None, total: int) -> Any:
     """An SB3 callback reporting ``on_step`` counts to ``progress`` (a ``ProgressReporter``) in ~100 reports."""
     if progress is None:
         return None
@@ -39,7 +39,7 @@ def _progress_callback(progress: Callable[[int], None] | None, total: int) -> An
     return _Report()
 
 
-def _progress(total: int, desc: str, unit: str, enabled: bool):
+def stage_progress_bar(total: int, desc: str, unit: str, enabled: bool):
     from sb3_active.progress import progress_bar
 
     return progress_bar(total, desc, unit, enabled=enabled, file=sys.stderr)

@@ -15,7 +15,7 @@ from sb3_active.experiments.layout import UNSMOOTHED_URL, RunPaths, lock_seed_di
 from sb3_active.experiments.stages.dataset import ensure_dataset
 from sb3_active.experiments.stages.online import select
 from sb3_active.experiments.stages.pretrain import pretrain_candidates
-from sb3_active.experiments.stages.progress import _say
+from sb3_active.experiments.stages.progress import say
 
 __all__ = ["run_experiment"]
 
@@ -104,7 +104,7 @@ def _run_seed_stages(
     from sb3_active.experiments.report import write_report
 
     prepare_run_dir(config, paths, seed, data)
-    _say(f"== {config.name}, seed {seed}: {paths.root}")
+    say(f"== {config.name}, seed {seed}: {paths.root}")
     if "pretrain" in stages:
         pretrain_candidates(config, seed, paths, backend, workers, address, progress_bar, data=data)
     if "select" in stages:
@@ -112,7 +112,7 @@ def _run_seed_stages(
         best = selector.best
         selector.close()  # releases online/'s lock
         if best:
-            _say(
+            say(
                 f"Best policy: {best.get('name')} after {best.get('iteration')} fine-tuning iterations, "
                 f"value estimate {best.get('value'):.3f}"
             )

@@ -12,11 +12,11 @@ from sb3_active.selection.state import SelectionState
 
 __all__ = ["TIE_RTOL", "SelectionRule"]
 
-#: Relative tolerance under which two scores count as tied (see :func:`_first_argmin`).
+#: Relative tolerance under which two scores count as tied (see :func:`first_argmin`).
 TIE_RTOL = 1e-12
 
 
-def _first_argmin(scores: list[float]) -> int:
+def first_argmin(scores: list[float]) -> int:
     """Index of the smallest score; ties go to the lowest index.
 
     Scores that are mathematically equal often differ in the last bits (e.g. the same
@@ -33,16 +33,16 @@ def _first_argmin(scores: list[float]) -> int:
     return next(i for i, s in enumerate(scores) if s <= limit)
 
 
-def _first_argmax(scores: list[float]) -> int:
-    return _first_argmin([-s for s in scores])
+def first_argmax(scores: list[float]) -> int:
+    return first_argmin([-s for s in scores])
 
 
-def _ranking(scores: list[float]) -> list[int]:
-    """Indices from the highest score to the lowest, ties (as in :func:`_first_argmin`) to the lowest index."""
+def rank_descending(scores: list[float]) -> list[int]:
+    """Indices from the highest score to the lowest, ties (as in :func:`first_argmin`) to the lowest index."""
     left = list(range(len(scores)))
     order = []
     while left:
-        k = _first_argmax([scores[i] for i in left])
+        k = first_argmax([scores[i] for i in left])
         order.append(left.pop(k))
     return order
 
@@ -99,14 +99,14 @@ class SelectionRule:
 
     def get_params(self) -> dict[str, Any]:
         """The rule's parameters, as ``make_rule(rule.name, **rule.get_params())`` takes them."""
-        return {k: getattr(self, k) for k in _init_params(type(self))}
+        return {k: getattr(self, k) for k in init_params(type(self))}
 
     def __repr__(self) -> str:
         params = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
         return f"{type(self).__name__}({params})"
 
 
-def _check_window(window: int) -> int:
+def check_window(window: int) -> int:
     if not is_whole_number(window) or window < 3:
         raise SelectionError(
             f"window must be an integer >= 3 (a line plus one residual degree of freedom), got {window!r}."
@@ -114,6 +114,6 @@ def _check_window(window: int) -> int:
     return int(window)
 
 
-def _init_params(cls: type) -> list[str]:
+def init_params(cls: type) -> list[str]:
     sig = inspect.signature(cls.__init__)
     return [p for p in sig.parameters if p != "self"]

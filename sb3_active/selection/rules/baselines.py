@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 
 from sb3_active.errors import SelectionError
-from sb3_active.selection.rules.base import SelectionRule, _first_argmax, _first_argmin, _ranking
+from sb3_active.selection.rules.base import SelectionRule, first_argmax, first_argmin, rank_descending
 from sb3_active.selection.state import SelectionState
 
 __all__ = [
@@ -29,7 +29,7 @@ class FineTuneAllRule(SelectionRule):
             return None
         counts = [len(v) for v in state.values]
         self.last_info = {"chosen_by": "round-robin"}
-        return _first_argmin([float(c) for c in counts])
+        return first_argmin([float(c) for c in counts])
 
 
 class SuccessiveHalvingRule(SelectionRule):
@@ -97,7 +97,7 @@ class SuccessiveHalvingRule(SelectionRule):
                 return alive, r
             latest = [state.values[i][target - 1] for i in alive]
             keep = -(-len(alive) // self.eta)
-            alive = sorted(alive[k] for k in _ranking(latest)[:keep])
+            alive = sorted(alive[k] for k in rank_descending(latest)[:keep])
         return alive, len(self.round_sizes(state.n_lineages))
 
     def select(self, state: SelectionState) -> int | None:
@@ -109,7 +109,7 @@ class SuccessiveHalvingRule(SelectionRule):
             self.last_info["chosen_by"] = "survivor"
             return alive[0]
         self.last_info["chosen_by"] = f"round {r}"
-        return alive[_first_argmin([float(len(state.values[i])) for i in alive])]
+        return alive[first_argmin([float(len(state.values[i])) for i in alive])]
 
 
 class D3RBRule(SelectionRule):
@@ -191,7 +191,7 @@ class D3RBRule(SelectionRule):
         coefficients = self._update(state)
         potentials = [d * math.sqrt(len(v)) for d, v in zip(coefficients, state.values, strict=True)]
         self.last_info = {"chosen_by": "balancing", "coefficients": list(coefficients), "potentials": potentials}
-        return _first_argmin(potentials)
+        return first_argmin(potentials)
 
 
 class FineTuneSingleRule(SelectionRule):
@@ -219,7 +219,7 @@ class FineTuneSingleRule(SelectionRule):
         values = state.values[lineage]
         if not values:
             return super().returned(state)
-        return lineage, _first_argmax(values) + 1
+        return lineage, first_argmax(values) + 1
 
 
 class BestRule(SelectionRule):

@@ -7,7 +7,7 @@ import math
 import statistics
 
 from sb3_active.errors import SelectionError
-from sb3_active.selection.rules.base import _first_argmin, _ranking
+from sb3_active.selection.rules.base import first_argmin, rank_descending
 from sb3_active.selection.rules.paper import ActiveRule
 from sb3_active.selection.state import SelectionState
 
@@ -243,11 +243,11 @@ class ActiveHalvingRule(ActiveRule):
         cut = int(memo.get("halving_cuts", 0))
         while cut < n_rounds and state.iterations_spent >= k + (n - k) * (cut + 1) / (n_rounds + 1):
             best = [max(state.values[i]) for i in alive]
-            alive = sorted(alive[j] for j in _ranking(best)[: sizes[cut + 1]])
+            alive = sorted(alive[j] for j in rank_descending(best)[: sizes[cut + 1]])
             cut += 1
         memo["halving_survivors"], memo["halving_cuts"] = alive, cut
         scores = self.last_info["score"]
         self.last_info["survivors"] = alive
         if len(alive) < k:
             self.last_info["chosen_by"] = "score among survivors"
-        return alive[_first_argmin([scores[i] for i in alive])]
+        return alive[first_argmin([scores[i] for i in alive])]

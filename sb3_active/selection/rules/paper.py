@@ -8,7 +8,7 @@ from typing import Any
 
 from sb3_active.errors import SelectionError
 from sb3_active.selection.forecasting import Forecast, forecast, forecast_horizon
-from sb3_active.selection.rules.base import SelectionRule, _check_window, _first_argmin
+from sb3_active.selection.rules.base import SelectionRule, check_window, first_argmin
 from sb3_active.selection.state import SelectionState
 
 __all__ = ["ActiveRule", "UCBRule", "required_scale"]
@@ -19,7 +19,7 @@ class _ForecastRule(SelectionRule):
 
     def __init__(self, window: int = 3) -> None:
         super().__init__()
-        self.window = _check_window(window)
+        self.window = check_window(window)
 
     def forecasts(self, state: SelectionState) -> list[Forecast]:
         """Every lineage's forecast at the current horizon ``δ = min(w, N − j)``."""
@@ -46,7 +46,7 @@ class _ForecastRule(SelectionRule):
             info["chosen_by"] = "init"
         else:
             scores = self.scores(state, fcs)
-            choice = _first_argmin(scores)
+            choice = first_argmin(scores)
             info["score"] = scores
             info["chosen_by"] = "score"
         self.last_info = info

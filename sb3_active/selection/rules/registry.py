@@ -9,7 +9,7 @@ from types import MappingProxyType
 from typing import Any
 
 from sb3_active.errors import SelectionError
-from sb3_active.selection.rules.base import SelectionRule, _init_params
+from sb3_active.selection.rules.base import SelectionRule, init_params
 from sb3_active.selection.rules.baselines import (
     BestRule,
     D3RBRule,
@@ -56,7 +56,7 @@ def rule_parameters(name: str) -> list[str]:
     key = str(name).lower()
     if key not in RULES:
         raise SelectionError(f"unknown selection rule {name!r}; valid rules: {', '.join(sorted(RULES))}.")
-    return _init_params(RULES[key])
+    return init_params(RULES[key])
 
 
 @dataclass(frozen=True)
@@ -112,7 +112,7 @@ class RuleSpec:
         return spec
 
     def build(self) -> SelectionRule:
-        """The rule object (:data:`RULES`\ [name](\*\*params))."""
+        """The rule object: ``RULES[name](**params)``."""
         return RULES[self.name](**self.params)
 
     def to_dict(self) -> dict[str, Any]:
