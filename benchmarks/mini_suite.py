@@ -86,6 +86,8 @@ SCALES: dict[str, dict[str, Any]] = {
               "eval_steps": 1000, "train_cap": None},
 }
 
+#: the rule of the study config, whose live run uses the study's own run dirs
+STUDY_RULE = "active"
 RULE_ORDER = ["random", "best", "fts", "fta", "halving", "d3rb", "ucb", "active"]
 WINDOWS = (3, 4, 5, 6, 7)
 
@@ -195,7 +197,7 @@ def study_config(spec: DatasetSpec, args: argparse.Namespace) -> dict[str, Any]:
             "budget": n * (train_steps + eval_steps),
             "train_steps": int(train_steps),
             "eval_steps": int(eval_steps),
-            "rule": "active",
+            "rule": STUDY_RULE,
             "rule_kwargs": {"window": 3},
             "seeds": list(args.bank_seeds),
             "fixed_reset_seed": 0,
@@ -290,9 +292,20 @@ def facts_path(results: Path, tag: str, name: str, seed: int) -> Path:
     return results / f"{tag}_facts_{name}_seed{seed}.json"
 
 
-def live_history(work: Path, name: str, seed: int) -> list[dict[str, Any]] | None:
-    """The live ``active`` run's history (what the live == replay check reads), ``None`` while there is none."""
-    state_file = work / "runs" / name / f"seed_{seed}" / "online" / "state.json"
+def live_root(work: Path, rule: str) -> Path:
+    """Root of the run dirs of the live runs with ``rule``: the study's own (``runs``, the config's rule
+    ``active``), or ``runs_live_<rule>`` holding a copy of the pretrained candidates."""
+    return work / ("runs" if rule == STUDY_RULE else f"runs_live_{rule}")
+
+
+def live_history_key(rule: str) -> str:
+    """The facts key of the live run with ``rule`` (``live_history`` for ``active``, as before other rules ran)."""
+    return "live_history" if rule == STUDY_RULE else f"live_history_{rule}"
+
+
+def live_history(work: Path, name: str, seed: int, rule: str = "active") -> list[dict[str, Any]] | None:
+    """The live ``rule`` run's history (what the live == replay check reads), ``None`` while there is none."""
+    state_file = live_root(work, rule) / name / f"seed_{seed}" / "online" / "state.json"
     if not state_file.is_file():
         return None
     keys = ("lineage", "iteration", "value", "transitions_spent", "best_value", "best_lineage", "best_iteration")
@@ -320,6 +333,11 @@ def package_versions() -> dict[str, str | None]:
     return out
 
 
+def live_rules_in(work: Path) -> list[str]:
+    """The rules with a live run root in ``work`` (``active``'s is the study's own ``runs``)."""
+    return [STUDY_RULE] + sorted(p.name[len("runs_live_"):] for p in work.glob("runs_live_*") if p.is_dir())
+
+
 def gather_facts(work: Path, name: str, seed: int, dataset_id: str | None) -> dict[str, Any]:
     """The facts this machine holds now (``None`` for each it does not); ``packages``, the versions installed
     here, only where this machine holds the bank's run dir (so, most likely, recorded it)."""
@@ -328,7 +346,7 @@ def gather_facts(work: Path, name: str, seed: int, dataset_id: str | None) -> di
         "dataset_return": dataset_return(dataset_id) if dataset_id else None,
         "compute": json.loads(c.read_text()) if (c := compute_file(work, name, seed)).is_file() else None,
         "job_seconds": jobs,
-        "live_history": live_history(work, name, seed),
+        **{live_history_key(r): live_history(work, name, seed, r) for r in live_rules_in(work)},
         "packages": package_versions() if jobs is not None else None,
     }
 
@@ -371,22 +389,50 @@ def stage_banks(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, 
         say(f"bank {spec.name} seed {seed}: {target} ({target.stat().st_size / 1024:.0f} KiB)")
 
 
+def live_config(config_file: Path, rule: str) -> Path:
+    """The study config with ``rule`` (its registered defaults) in place of ``active``, beside the study's."""
+    if rule == STUDY_RULE:
+        return config_file
+    study = yaml.safe_load(config_file.read_text())
+    for entry in study.values():
+        entry["rule"], entry["rule_kwargs"] = rule, {}
+    path = config_file.with_name(f"{config_file.stem}.live-{rule}.yml")
+    path.write_text(yaml.safe_dump(study, sort_keys=False))
+    return path
+
+
 def stage_live(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, work: Path, results: Path) -> None:
-    for seed in args.bank_seeds:
-        if bank_path(work, spec.name, seed).is_file():
-            run_cli(["select", from_root(config_file), "--run-dir", from_root(work / "runs"), "--seed", str(seed),
-                     "--no-progress"], work / "logs" / f"{spec.name}_live_seed{seed}.log")
+    """For every bank seed and every rule of ``--live-rules``: ``sb3-active select`` with the rule on the bank's own
+    pretrained candidates (copied into ``runs_live_<rule>`` for a rule other than the study's), resumable."""
+    for rule in args.live_rules:
+        config = live_config(config_file, rule)
+        for seed in args.bank_seeds:
+            if not bank_path(work, spec.name, seed).is_file():
+                continue
+            source = work / "runs" / spec.name / f"seed_{seed}" / "candidates"
+            target = live_root(work, rule) / spec.name / f"seed_{seed}" / "candidates"
+            if rule != STUDY_RULE and not target.is_dir():
+                staging = target.with_name("candidates.copying")
+                shutil.rmtree(staging, ignore_errors=True)
+                shutil.copytree(source, staging)
+                staging.rename(target)
+            suffix = "" if rule == STUDY_RULE else f"_{rule}"
+            run_cli(["select", from_root(config), "--run-dir", from_root(live_root(work, rule)), "--seed", str(seed),
+                     "--no-progress"], work / "logs" / f"{spec.name}_live{suffix}_seed{seed}.log")
             update_facts(results, args.tag, spec.name, seed, work, spec.dataset_id)
 
 
-def live_check(facts: dict[str, Any], name: str, seed: int, bank: Any, active: Any) -> dict[str, Any] | None:
-    """The live ``active`` run of bank seed ``seed`` (its history kept in ``facts``) against ``active``, the replay
-    of ``active`` on its bank, re-checked at every analysis; ``None`` while there is no live run. A facts file from
-    before the history was kept holds only the check's outcome (``live``): that is returned as it was."""
-    history = facts.get("live_history")
+def live_check(
+    facts: dict[str, Any], name: str, seed: int, bank: Any, replayed: Any, rule: str = "active"
+) -> dict[str, Any] | None:
+    """The live ``rule`` run of bank seed ``seed`` (its history kept in ``facts``) against ``replayed``, the replay
+    of ``rule`` on its bank with the live run's seed, re-checked at every analysis; ``None`` while there is no live
+    run. A facts file from before the history was kept holds only the check's outcome (``live``): that is returned
+    as it was."""
+    history = facts.get(live_history_key(rule))
     if history is None:
-        return facts.get("live")
-    out = active
+        return facts.get("live") if rule == STUDY_RULE else None
+    out = replayed
     live_choices = [int(h["lineage"]) for h in history]
     live_values = [float(h["value"]) for h in history]
     replay_values = [float(v) for v in _replayed_values(bank, out.choices)]
@@ -396,6 +442,7 @@ def live_check(facts: dict[str, Any], name: str, seed: int, bank: Any, active: A
     return {
         "dataset": name,
         "seed": seed,
+        "rule": rule,
         "finished": finished,
         "iterations_live": len(live_choices),
         "iterations_replay": len(out.choices),
@@ -602,6 +649,10 @@ def analyse(specs: list[DatasetSpec], args: argparse.Namespace, work: Path, resu
                 "facts_file": facts_path(results, args.tag, name, seed).name,
                 "packages": facts.get("packages"),
                 "live": None if args.no_live else live_check(facts, name, seed, bank, active),
+                "live_rules": {} if args.no_live else {
+                    r: live_check(facts, name, seed, bank, replay(r, bank, seed=seed), r)
+                    for r in args.live_rules if r != STUDY_RULE
+                },
             })
             plot_bank(bank, active, fta, results / f"{args.tag}_curves_{name}_seed{seed}.png", name, seed)
         summary["datasets"][name] = ds
@@ -778,20 +829,21 @@ def markdown(summary: dict[str, Any], command: str, meta: dict[str, Any]) -> str
             out.append(f"| {name} | {b['seed']} | " + " | ".join(
                 f"{pre[a]:.1f} ({mx[a]:.1f})" if a in pre else "-" for a in ["awac", "iql", "calql", "rebrac"]) + " |")
     out += ["", "## Live run == replay", "",
-            ("`sb3-active select` with `active` on the same pretrained candidates and seed, against the replay of "
-             "`active` on the bank."), "",
-            ("| dataset | seed | finished | iterations (live / replay) | choices equal | values equal | returned live | "
-             "returned replay |"), "|---|---|---|---|---|---|---|---|"]
+            ("`sb3-active select` with the rule on the same pretrained candidates and seed, against the replay of "
+             "the rule on the bank."), "",
+            ("| dataset | seed | rule | finished | iterations (live / replay) | choices equal | values equal | "
+             "returned live | returned replay |"), "|---|---|---|---|---|---|---|---|---|"]
     for name, ds in summary["datasets"].items():
         for b in ds["banks"]:
-            lv = b.get("live")
-            if lv is None:
-                out.append(f"| {name} | {b['seed']} | not run | | | | | |")
-            else:
-                out.append(f"| {name} | {b['seed']} | {lv['finished']} | {lv['iterations_live']} / "
-                           f"{lv['iterations_replay']} | {lv['choices_equal']} | {lv['values_equal']} | "
-                           f"{lv['returned_live']} ({lv['value_live']}) | {lv['returned_replay']} "
-                           f"({lv['value_replay']}) |")
+            checks = [(STUDY_RULE, b.get("live")), *sorted((b.get("live_rules") or {}).items())]
+            for rule, lv in checks:
+                if lv is None:
+                    out.append(f"| {name} | {b['seed']} | `{rule}` | not run | | | | | |")
+                else:
+                    out.append(f"| {name} | {b['seed']} | `{rule}` | {lv['finished']} | {lv['iterations_live']} / "
+                               f"{lv['iterations_replay']} | {lv['choices_equal']} | {lv['values_equal']} | "
+                               f"{lv['returned_live']} ({lv['value_live']}) | {lv['returned_replay']} "
+                               f"({lv['value_replay']}) |")
     out += ["", "Plots: `" + "`, `".join(sorted(summary.get("plots", []))) + "`.", ""]
     if summary.get("notes"):
         out += ["## Notes", "", summary["notes"], ""]
@@ -834,6 +886,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--stages", nargs="+", default=["banks", "live", "analysis"],
                    choices=["banks", "live", "analysis"])
     p.add_argument("--no-live", action="store_true", help="skip the live == replay check")
+    p.add_argument("--live-rules", nargs="+", default=[STUDY_RULE], metavar="RULE",
+                   help="rules whose live run is checked against their replay on each bank (default: active)")
     p.add_argument("--subsets", type=int, default=200, help="random candidate subsets per bank")
     p.add_argument("--subset-size", type=int, default=8)
     p.add_argument("--replay-seeds", type=int, default=10, help="replay seeds for rules with an RNG")
@@ -849,6 +903,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.subset_size < 2:
         p.error("--subset-size must be at least 2")
+    from sb3_active.selection.rules import RULES
+
+    unknown = [r for r in args.live_rules if r not in RULES]
+    if unknown:
+        p.error(f"--live-rules: unknown rule(s) {', '.join(unknown)}; valid: {', '.join(sorted(RULES))}")
     return args
 
 

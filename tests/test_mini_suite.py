@@ -29,6 +29,7 @@ ARGS = [
     "--algos", "iql",  # IQL x {default, half} batch size x {default, half} learning rate: K = 4
     "--pretrain-steps", "20", "--n-iterations", "5", "--train-steps", "20", "--eval-steps", "30",
     "--net-arch", "8,8", "--subsets", "4", "--subset-size", "2", "--replay-seeds", "2", "--workers", "0",
+    "--live-rules", "active", "active_commit",  # active: the study's run dirs; active_commit: a copy of its candidates
 ]
 
 
@@ -49,6 +50,10 @@ def test_driver_end_to_end_and_resume(tmp_path, monkeypatch):
     assert live["finished"] and live["choices_equal"] and live["values_equal"], live
     assert live["returned_live"] == live["returned_replay"]
     assert live["value_live"] == pytest.approx(live["value_replay"], abs=1e-9)
+    other = ds["live_rules"]["active_commit"]
+    assert other["rule"] == "active_commit" and other["finished"] and other["choices_equal"] and other["values_equal"]
+    assert other["returned_live"] == other["returned_replay"]
+    assert (work / "runs_live_active_commit" / "tiny" / "seed_0" / "online" / "state.json").is_file()
     assert sum(ds["budget_per_lineage_active"]) == 5 and sum(ds["budget_per_lineage_fta"]) == 5
     for table in ("full", "full16", "budget75", "window"):
         assert set(summary[table]["overall"]) >= ({"active w=3", "active w=7"} if table == "window"
@@ -58,6 +63,7 @@ def test_driver_end_to_end_and_resume(tmp_path, monkeypatch):
     assert summary["full16"]["per_dataset"]["tiny"]["best"]["mean"] <= 100.0 + 1e-9
     md = (results / "mini_suite.md").read_text()
     assert "Table 1 analogue" in md and "75 % budget" in md and "Window ablation" in md and "Live run" in md
+    assert "| tiny | 0 | `active_commit` | True |" in md
     assert (results / "mini_suite_scores.png").stat().st_size > 0
     assert (results / "mini_suite_curves_tiny_seed0.png").stat().st_size > 0
     compute = json.loads((work / "logs" / "tiny_bank_seed0.compute.json").read_text())
@@ -81,7 +87,9 @@ def test_driver_end_to_end_and_resume(tmp_path, monkeypatch):
     shutil.rmtree(tmp_path / "minari")
     summary3 = driver.main([*argv, "--stages", "analysis"])
     ds3 = summary3["datasets"]["tiny"]["banks"][0]
-    for key in ("dataset_return", "job_seconds", "compute", "live", "pretrained_normalized_by_dataset", "packages"):
+    assert len(facts["live_history_active_commit"]) == 5
+    for key in ("dataset_return", "job_seconds", "compute", "live", "live_rules", "pretrained_normalized_by_dataset",
+                "packages"):
         assert ds3[key] == ds[key], key
     assert json.loads((results / "mini_suite_facts_tiny_seed0.json").read_text()) == facts  # nothing dropped
     # facts belong to one bank: a bank file recorded again (here: edited) does not inherit them
