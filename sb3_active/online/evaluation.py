@@ -21,7 +21,10 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.policies import BasePolicy
 
 from sb3_active.errors import LineageError
 from sb3_active.numbers import is_whole_number
@@ -34,6 +37,7 @@ __all__ = [
     "max_episode_steps",
     "measure_pseudo_value",
     "pseudo_value_record",
+    "policy_actor",
     "run_evaluation",
 ]
 
@@ -110,6 +114,52 @@ class Evaluation:
     partial: bool = False
 
 
+def policy_actor(model: BaseAlgorithm, deterministic: bool) -> Callable[[np.ndarray], np.ndarray]:
+    """``obs -> action`` for one unbatched observation, the same action ``model.predict(obs, deterministic)`` gives,
+    bit for bit, at a fraction of its per-call overhead.
+
+    ``predict`` re-enters eval mode, re-validates the observation's shape and type and rebuilds its checks at every
+    call; an evaluation makes thousands of calls to the same policy, so this sets eval mode once and keeps only the
+    operations that make the action: the observation as a tensor (``obs_as_tensor``'s dtype, so the policy's own
+    preprocessing casts it as before), ``policy._predict`` under ``torch.inference_mode`` (``predict`` uses
+    ``no_grad``: the same arithmetic), then ``predict``'s unscaling or clipping. It applies where ``predict`` would
+    do just that: a stock SB3 ``predict`` / ``obs_to_tensor`` (not overridden) and a deterministic policy on
+    ``Box`` observation and action spaces; otherwise (a stochastic evaluation draws from torch's RNG, a ``Dict``
+    observation, a custom ``predict``) it is ``model.predict`` itself.
+
+    :param model: the SB3 model evaluated
+    :param deterministic: as ``model.predict``'s ``deterministic``
+    :return: a function of one observation, shape ``observation_space.shape``, to one action, shape
+        ``action_space.shape`` (the env's units)
+    """
+    policy = model.policy
+    fast = (
+        deterministic
+        and type(model).predict is BaseAlgorithm.predict
+        and type(policy).predict is BasePolicy.predict
+        and type(policy).obs_to_tensor is BasePolicy.obs_to_tensor
+        and isinstance(policy.observation_space, spaces.Box)
+        and isinstance(policy.action_space, spaces.Box)
+    )
+    if not fast:
+        return lambda obs: model.predict(obs, deterministic=deterministic)[0]
+    obs_shape, action_shape = policy.observation_space.shape, policy.action_space.shape
+    low, high, squash, device = policy.action_space.low, policy.action_space.high, policy.squash_output, policy.device
+    policy.set_training_mode(False)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs)
+        if obs.shape != obs_shape:  # predict's own check and message (a batch would be acted on as one)
+            return model.predict(obs, deterministic=True)[0]
+        with th.inference_mode():
+            action = policy._predict(th.as_tensor(obs.reshape((1, *obs_shape)), device=device), deterministic=True)
+        action = action.cpu().numpy().reshape((-1, *action_shape))
+        action = policy.unscale_action(action) if squash else np.clip(action, low, high)
+        return action.squeeze(axis=0)
+
+    return act
+
+
 def run_evaluation(
     model: BaseAlgorithm,
     env: gym.Env,
@@ -122,12 +172,13 @@ def run_evaluation(
     The first reset is seeded with ``reset_seed`` unless the env is a ``FixedResetSeed`` (it then
     resets to its fixed start every time); later resets continue the env's RNG.
     """
+    act = policy_actor(model, protocol.deterministic)
     obs, _ = env.reset(seed=None if has_fixed_reset(env) else reset_seed)
     returns: list[float] = []
     episode_return = 0.0
     steps = 0
     while protocol.eval_episodes is not None or steps < protocol.eval_steps:
-        action, _ = model.predict(obs, deterministic=protocol.deterministic)
+        action = act(obs)
         obs, reward, terminated, truncated, _ = env.step(action)
         steps += 1
         if charge is not None:
