@@ -3,7 +3,11 @@
 For each algorithm (ours, and SB3's own SAC as the yardstick) and each network width, one process:
 
 1. a random-policy dataset of the env (``manager_overhead.random_dataset``) and the model on it;
-2. ``--pretrain-steps`` offline gradient steps, the last half timed (``offline step``: ms per step);
+2. ``--pretrain-steps`` offline gradient steps, the last half timed (``offline step``: ms per step), then the
+   same number again under ``cProfile`` (the offline step's split into the ``train:`` categories) and one step
+   under ``torch.utils.flop_counter.FlopCounterMode`` (the step's matmul FLOPs, forward and backward: with the
+   timed step and this machine's single-thread ``sgemm`` rate, whether a step is bound by arithmetic or by
+   per-op overhead);
 3. ``ActiveO2O`` with that one candidate, rule ``fta``, ``--iterations`` iterations of ``--train-steps``
    + ``--eval-steps`` transitions, in a temporary run dir, under ``cProfile``; the first iteration is a
    warm-up and is not counted when ``--iterations`` > 1 (its share is subtracted using the history's
@@ -79,6 +83,21 @@ def split(stats: pstats.Stats) -> dict[str, float]:
     return out
 
 
+def sgemm_gflops(n: int = 1024, repeats: int = 5) -> float:
+    """This machine's single-thread float32 matmul rate (GFLOP/s, best of ``repeats`` ``n``×``n`` products): the
+    arithmetic bound a gradient step's FLOPs are compared with."""
+    import torch as th
+
+    a, b = th.randn(n, n), th.randn(n, n)
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
+
+
 def build(algo: str, env_id: str, data: Any, net_arch: list[int], seed: int = 0) -> Any:
     import gymnasium as gym
     from stable_baselines3 import SAC
@@ -108,6 +127,23 @@ def one(algo: str, net_arch: list[int], args: argparse.Namespace, data: Any) -> 
     pretrain(model, data, half, progress_bar=False)
     offline = {"wall_ms_per_step": 1e3 * (time.perf_counter() - t0) / half,
                "cpu_ms_per_step": 1e3 * (time.process_time() - c0) / half}
+    prof = cProfile.Profile()
+    c0 = time.process_time()
+    prof.enable()
+    pretrain(model, data, half, progress_bar=False)
+    prof.disable()
+    profiled_s = time.process_time() - c0
+    parts = split(pstats.Stats(prof))
+    inner = ("train: replay sampling", "train: backward", "train: optimizer step", "train: zero_grad",
+             "train: target update", "train: logger")
+    offline["shares"] = {k: parts[k] / profiled_s for k in inner}
+    offline["shares"]["train: forward and loss (rest)"] = max(0.0, 1.0 - sum(offline["shares"].values()))
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        pretrain(model, data, 1, progress_bar=False)
+    offline["gflop_per_step"] = counter.get_total_flops() / 1e9
+    offline["achieved_gflops"] = offline["gflop_per_step"] / (offline["cpu_ms_per_step"] / 1e3)
     budget = args.iterations * (args.train_steps + args.eval_steps)
     runs = {}
     for mode in ("plain", "profiled"):
@@ -153,6 +189,22 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         out.append(f"| {r['algo']} | {'x'.join(map(str, r['net_arch']))} | {r['offline']['wall_ms_per_step']:.2f} | "
                    f"{r['wall_ms_per_transition_unprofiled']:.2f} | "
                    + " | ".join(f"{100 * r['shares'].get(c, 0.0):.0f} %" for c in cats) + " |")
+    off_cats = [c for c in cats if c.startswith("train: ") and c != "train: total"]
+    out += ["", "## One offline pretraining step", "",
+            (f"CPU ms per step (timed unprofiled), its matmul GFLOP (forward + backward, `FlopCounterMode`), the rate it "
+             f"achieves and that rate as a share of this machine's single-thread sgemm rate "
+             f"({meta.get('sgemm_gflops_1thread', float('nan')):.0f} GFLOP/s, 1024³): a step far below it is bound by "
+             "per-op overhead, not arithmetic. Then the step's split (shares of the profiled steps)."), "",
+            "| algo | net | ms/step | GFLOP/step | GFLOP/s | % of sgemm | " + " | ".join(off_cats) + " |",
+            "|---|---|---|---|---|---|" + "---|" * len(off_cats)]
+    for r in rows:
+        o = r["offline"]
+        if "gflop_per_step" not in o:
+            continue
+        peak = meta.get("sgemm_gflops_1thread") or float("nan")
+        out.append(f"| {r['algo']} | {'x'.join(map(str, r['net_arch']))} | {o['cpu_ms_per_step']:.2f} | "
+                   f"{o['gflop_per_step']:.3f} | {o['achieved_gflops']:.1f} | {100 * o['achieved_gflops'] / peak:.0f} % | "
+                   + " | ".join(f"{100 * o['shares'].get(c, 0.0):.0f} %" for c in off_cats) + " |")
     out += ["", "## Top five costs per run", ""]
     for r in rows:
         out.append(f"- {r['algo']} {'x'.join(map(str, r['net_arch']))}: "
@@ -188,6 +240,7 @@ def main(argv: list[str] | None = None) -> None:
             mini_suite.say(f"{algo} {arch}")
             rows.append(one(algo, [int(x) for x in arch.split(",")], args, data))
     meta = mini_suite.machine_meta()
+    meta["sgemm_gflops_1thread"] = sgemm_gflops()
     meta.update({"command": "python benchmarks/iteration_profile.py " + shlex.join(argv if argv is not None else sys.argv[1:]),
                  "load_before": load_before, "load_after": meta["load"], "torch_threads": th.get_num_threads(),
                  "env": args.env, "iterations": args.iterations, "train_steps": args.train_steps,
