@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     load_before = os.getloadavg()
     rows = [measure(e, a, net_arch, args.steps, args.repeats) for e in args.envs for a in args.algos]
     load_after = os.getloadavg()
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=False).stdout
     out = {
         "command": "python benchmarks/eval_speed.py " + shlex.join(argv if argv is not None else sys.argv[1:]),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
@@ -106,13 +106,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     md = [
         "# One evaluation transition: bare env step, `model.predict`, `policy_actor`", "",
         f"Command: `{out['command']}`", "",
-        f"Date {out['date']}; code {out['commit']}; {out['cpus']} logical CPUs; load average before "
-        f"{'/'.join(f'{x:.1f}' for x in load_before)}, after {'/'.join(f'{x:.1f}' for x in load_after)}; "
-        f"torch threads {out['torch_threads']}. CPU time per transition, the minimum of {args.repeats} interleaved "
-        f"runs of {args.steps} deterministic steps from reset seed 0; untrained networks (the cost of acting does "
-        "not depend on the weights).", "",
-        "| env | algo | net | bare env step (ms) | + `model.predict` (ms, × bare) | + `policy_actor` (ms, × bare) | "
-        "speed-up | same actions |",
+        (f"Date {out['date']}; code {out['commit']}; {out['cpus']} logical CPUs; load average before "
+         f"{'/'.join(f'{x:.1f}' for x in load_before)}, after {'/'.join(f'{x:.1f}' for x in load_after)}; "
+         f"torch threads {out['torch_threads']}. CPU time per transition, the minimum of {args.repeats} interleaved "
+         f"runs of {args.steps} deterministic steps from reset seed 0; untrained networks (the cost of acting does "
+         "not depend on the weights)."), "",
+        ("| env | algo | net | bare env step (ms) | + `model.predict` (ms, × bare) | + `policy_actor` (ms, × bare) | "
+         "speed-up | same actions |"),
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:

@@ -86,6 +86,26 @@ SCALES: dict[str, dict[str, Any]] = {
               "eval_steps": 1000, "train_cap": None},
 }
 
+#: The paper's Table 1 (its "Main Results", 1 M budget, 200 iterations of 4 K + 1 K, its own candidates and
+#: seeds): normalized score per dataset of this suite that the paper has, rule -> mean. "pen." is the paper's
+#: InvertedDoublePendulum, "rea." Reacher, "swi." Swimmer, "walk." Walker2d; the maze rows are named by maze.
+PAPER_TABLE1: dict[str, dict[str, float]] = {
+    "pointmaze-umaze-dense-medium": {"random": -19.6, "best": 1.5, "fts": 66.2, "fta": 92.9, "active": 97.5},
+    "inverted-double-pendulum-medium": {"random": 0.2, "best": 0.8, "fts": 83.1, "fta": 100.0, "active": 100.0},
+    "inverted-double-pendulum-expert": {"random": 0.2, "best": 0.6, "fts": 95.4, "fta": 100.0, "active": 100.0},
+    "swimmer-medium": {"random": 22.6, "best": 36.9, "fts": 46.6, "fta": 48.8, "active": 61.4},
+    "swimmer-expert": {"random": -11.6, "best": 54.3, "fts": 51.2, "fta": 54.0, "active": 67.8},
+    "reacher-medium": {"random": 60.3, "best": 81.4, "fts": 75.4, "fta": 98.8, "active": 99.9},
+    "reacher-expert": {"random": 83.0, "best": 86.2, "fts": 97.0, "fta": 100.0, "active": 99.9},
+    "hopper-simple": {"random": -0.3, "best": 0.5, "fts": 44.9, "fta": 36.1, "active": 96.5},
+    "hopper-medium": {"random": -0.0, "best": 2.6, "fts": 58.9, "fta": 29.7, "active": 72.9},
+    "hopper-expert": {"random": -0.2, "best": 0.1, "fts": 55.2, "fta": 35.5, "active": 92.3},
+    "walker2d-simple": {"random": 2.6, "best": 7.5, "fts": 46.9, "fta": 35.1, "active": 70.9},
+    "walker2d-medium": {"random": 2.5, "best": 8.7, "fts": 53.7, "fta": 22.9, "active": 74.3},
+    "walker2d-expert": {"random": 5.0, "best": 7.9, "fts": 54.2, "fta": 31.0, "active": 60.9},
+}
+PAPER_RULES = ("random", "best", "fts", "fta", "active")
+
 #: the rule of the study config, whose live run uses the study's own run dirs
 STUDY_RULE = "active"
 RULE_ORDER = ["random", "best", "fts", "fta", "halving", "d3rb", "ucb", "active"]
@@ -658,6 +678,7 @@ def analyse(specs: list[DatasetSpec], args: argparse.Namespace, work: Path, resu
         summary["datasets"][name] = ds
     for key, table in tables.items():
         summary[key] = summarise(table)
+    summary["paper_way"] = paper_way(tables, summary)
     plot_scores(summary["full"], results / f"{args.tag}_scores.png",
                 f"normalized score, {args.subset_size}-candidate subsets (mean, 95 % CI)")
     return summary
@@ -786,6 +807,73 @@ def table_md(table: dict[str, Any], caption: str) -> list[str]:
     return lines + [""]
 
 
+def per_seed_means(table: dict[str, dict[str, list[np.ndarray]]], name: str, rule: str) -> list[float]:
+    """The mean score of ``rule`` on each bank seed of dataset ``name`` (one entry per bank)."""
+    return [float(np.nanmean(a)) for a in table.get(name, {}).get(rule, [])]
+
+
+def paper_way(tables: dict[str, Any], summary: dict[str, Any]) -> dict[str, Any]:
+    """Table 1 the paper's way, per dataset: for each of the paper's rules, ours (mean over subsets, then mean ± std
+    over bank seeds; the CI over subsets, bank seeds pooled) beside the paper's value where it has the dataset; and
+    whether choosing (``best``) or fine-tuning one policy (``fts``) carries the score, here and in the paper."""
+    out: dict[str, Any] = {}
+    for name in summary["full"]["per_dataset"]:
+        paper = PAPER_TABLE1.get(name)
+        rows: dict[str, Any] = {}
+        for rule in PAPER_RULES:
+            seeds = per_seed_means(tables["full"], name, rule)
+            pooled = summary["full"]["per_dataset"][name].get(rule)
+            if not seeds or pooled is None:
+                continue
+            rows[rule] = {"mean_over_seeds": float(np.mean(seeds)),
+                          "std_over_seeds": float(np.std(seeds, ddof=1)) if len(seeds) > 1 else None,
+                          "n_seeds": len(seeds), "ci_over_subsets": pooled["ci"],
+                          "paper": None if paper is None else paper.get(rule)}
+        carries = None
+        if "best" in rows and "fts" in rows:
+            ours = "choosing (best)" if rows["best"]["mean_over_seeds"] > rows["fts"]["mean_over_seeds"] else \
+                "fine-tuning (fts)"
+            theirs = None if paper is None else ("choosing (best)" if paper["best"] > paper["fts"] else "fine-tuning (fts)")
+            carries = {"ours": ours, "paper": theirs, "agree": None if theirs is None else ours == theirs,
+                       "best_minus_fts": rows["best"]["mean_over_seeds"] - rows["fts"]["mean_over_seeds"],
+                       "paper_best_minus_fts": None if paper is None else paper["best"] - paper["fts"]}
+        out[name] = {"rules": rows, "carries": carries}
+    return out
+
+
+def paper_way_md(paper: dict[str, Any], subset_size: int) -> list[str]:
+    lines = [f"## The paper's way: Table 1 beside ours ({subset_size}-candidate subsets)", "",
+             ("Ours: the mean over subsets per bank seed, then mean ± std over bank seeds (std only with several "
+              "seeds), and [the 95 % CI over subsets, seeds pooled]. Paper: its Table 1 value for the same environment "
+              "and level (1 M budget, its own candidates; '–' where the paper has no such dataset). The last columns "
+              "ask the paper's question: does choosing among the pretrained policies (`best`) or fine-tuning one "
+              "(`fts`) carry the score?"), "",
+             "| dataset | seeds | " + " | ".join(f"{r} ours | {r} paper" for r in PAPER_RULES)
+             + " | best − fts ours | best − fts paper | carries ours | carries paper |",
+             "|---|---|" + "---|---|" * len(PAPER_RULES) + "---|---|---|---|"]
+    for name, entry in paper.items():
+        cells = []
+        n_seeds = max((r["n_seeds"] for r in entry["rules"].values()), default=0)
+        for rule in PAPER_RULES:
+            r = entry["rules"].get(rule)
+            if r is None:
+                cells += ["-", "-"]
+                continue
+            ours = f"{r['mean_over_seeds']:.1f}" + (f" ± {r['std_over_seeds']:.1f}" if r["std_over_seeds"] is not None
+                                                    else "")
+            ours += f" [{r['ci_over_subsets'][0]:.1f}, {r['ci_over_subsets'][1]:.1f}]"
+            cells += [ours, "–" if r["paper"] is None else f"{r['paper']:.1f}"]
+        c = entry["carries"] or {}
+        cells += [
+            "-" if c.get("best_minus_fts") is None else f"{c['best_minus_fts']:+.1f}",
+            "–" if c.get("paper_best_minus_fts") is None else f"{c['paper_best_minus_fts']:+.1f}",
+            c.get("ours") or "-",
+            c.get("paper") or "–",
+        ]
+        lines.append(f"| {name} | {n_seeds} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def markdown(summary: dict[str, Any], command: str, meta: dict[str, Any]) -> str:
     out = ["# The paper's Table 1 on the mini-suite: curve banks, every rule replayed", "",
            f"Command: `{command}`", "",
@@ -816,6 +904,8 @@ def markdown(summary: dict[str, Any], command: str, meta: dict[str, Any]) -> str
     out += ["", summary.get("protocol_note", ""), ""]
     out += table_md(summary["full"], f"## Table 1 analogue: {summary['subset_size']}-candidate subsets "
                     f"({summary['subsets']} per bank), normalized score mean ± std [95 % bootstrap CI]")
+    if summary.get("paper_way"):
+        out += paper_way_md(summary["paper_way"], summary["subset_size"])
     out += table_md(summary["full16"], "## The full candidate set of each bank (one problem per bank; "
                     "deterministic rules have no spread here)")
     out += table_md(summary["budget75"], "## 75 % budget (N′ = ⌊0.75 N⌋), subsets")

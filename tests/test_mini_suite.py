@@ -64,6 +64,7 @@ def test_driver_end_to_end_and_resume(tmp_path, monkeypatch):
     md = (results / "mini_suite.md").read_text()
     assert "Table 1 analogue" in md and "75 % budget" in md and "Window ablation" in md and "Live run" in md
     assert "| tiny | 0 | `active_commit` | True |" in md
+    assert "The paper's way" in md and summary["paper_way"]["tiny"]["rules"]["active"]["paper"] is None
     assert (results / "mini_suite_scores.png").stat().st_size > 0
     assert (results / "mini_suite_curves_tiny_seed0.png").stat().st_size > 0
     compute = json.loads((work / "logs" / "tiny_bank_seed0.compute.json").read_text())
@@ -139,3 +140,28 @@ def test_bank_facts_record_every_package_a_bank_runs_on():
     for name in ("sb3_active", "stable_baselines3", "sb3_contrib", "torch", "numpy", "gymnasium",
                  "gymnasium_robotics", "mujoco", "minari", "h5py"):
         assert versions[name] == metadata.version(name), name
+
+
+def test_table_1_the_papers_way_puts_the_papers_value_beside_ours():
+    """Per dataset: ours as mean ± std over bank seeds, the paper's Table 1 value beside it, and whether choosing
+    (best) or fine-tuning one policy (fts) carries the score, here and in the paper (issue 20, step 3)."""
+    driver = _driver()
+    rules = ("random", "best", "fts", "fta", "active")
+    seed_scores = {"random": (1.0, 3.0), "best": (40.0, 50.0), "fts": (20.0, 30.0), "fta": (60.0, 62.0),
+                   "active": (70.0, 80.0)}
+    tables = {"full": {"hopper-medium": {r: [np.full(4, a), np.full(4, b)] for r, (a, b) in seed_scores.items()},
+                       "mine": {r: [np.full(4, a)] for r, (a, _b) in seed_scores.items()}}}
+    summary = {"full": driver.summarise(tables["full"]), "subset_size": 8}
+    paper = driver.paper_way(tables, summary)
+    active = paper["hopper-medium"]["rules"]["active"]
+    assert active["mean_over_seeds"] == 75.0 and active["std_over_seeds"] == pytest.approx(np.std([70, 80], ddof=1))
+    assert active["paper"] == 72.9 and active["n_seeds"] == 2
+    carries = paper["hopper-medium"]["carries"]
+    assert carries["ours"] == "choosing (best)" and carries["paper"] == "fine-tuning (fts)" and carries["agree"] is False
+    assert carries["best_minus_fts"] == 20.0 and carries["paper_best_minus_fts"] == pytest.approx(2.6 - 58.9)
+    mine = paper["mine"]
+    assert mine["rules"]["active"]["std_over_seeds"] is None and mine["rules"]["active"]["paper"] is None
+    assert mine["carries"]["paper"] is None and mine["carries"]["agree"] is None
+    md = "\n".join(driver.paper_way_md(paper, 8))
+    assert "| hopper-medium | 2 | 2.0 ± 1.4" in md and "| 72.9 |" in md and "| mine | 1 |" in md
+    assert set(rules) == set(driver.PAPER_RULES)

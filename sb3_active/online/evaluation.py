@@ -36,8 +36,8 @@ __all__ = [
     "has_fixed_reset",
     "max_episode_steps",
     "measure_pseudo_value",
-    "pseudo_value_record",
     "policy_actor",
+    "pseudo_value_record",
     "run_evaluation",
 ]
 
