@@ -165,3 +165,10 @@ def test_table_1_the_papers_way_puts_the_papers_value_beside_ours():
     md = "\n".join(driver.paper_way_md(paper, 8))
     assert "| hopper-medium | 2 | 2.0 ± 1.4" in md and "| 72.9 |" in md and "| mine | 1 |" in md
     assert set(rules) == set(driver.PAPER_RULES)
+
+
+def test_an_unknown_live_rule_is_refused_before_anything_runs(capsys):
+    driver = _driver()
+    with pytest.raises(SystemExit):
+        driver.parse_args(["--live-rules", "active", "greedy"])
+    assert "--live-rules: unknown rule(s) greedy; valid: active" in capsys.readouterr().err

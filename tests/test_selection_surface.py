@@ -118,6 +118,7 @@ def test_rule_spec_normalises_once_and_round_trips() -> None:
 
     spec = RuleSpec("Active", {"window": 4})
     assert spec.name == "active" and dict(spec.params) == {"window": 4}
+    assert repr(spec) == "RuleSpec('active', {'window': 4})"
     with pytest.raises(TypeError):
         spec.params["window"] = 5  # read-only: a spec cannot drift after it was checked
     assert RuleSpec.from_dict(spec.to_dict()) == spec and spec.to_dict() == {"name": "active", "params": {"window": 4}}

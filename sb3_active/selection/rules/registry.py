@@ -111,6 +111,9 @@ class RuleSpec:
         spec.build()
         return spec
 
+    def __repr__(self) -> str:
+        return f"RuleSpec({self.name!r}, {dict(self.params)!r})"
+
     def build(self) -> SelectionRule:
         """The rule object: ``RULES[name](**params)``."""
         return RULES[self.name](**self.params)
