@@ -358,12 +358,26 @@ def live_rules_in(work: Path) -> list[str]:
     return [STUDY_RULE] + sorted(p.name[len("runs_live_"):] for p in work.glob("runs_live_*") if p.is_dir())
 
 
-def gather_facts(work: Path, name: str, seed: int, dataset_id: str | None) -> dict[str, Any]:
+def run_dir_dataset_fingerprint(work: Path, name: str, seed: int) -> dict[str, Any] | None:
+    """The fingerprint of the dataset the bank's run dir was made with (its ``experiment.json``), if here."""
+    record = work / "runs" / name / f"seed_{seed}" / "experiment.json"
+    if not record.is_file():
+        return None
+    return json.loads(record.read_text()).get("dataset_fingerprint")
+
+
+def gather_facts(
+    work: Path, name: str, seed: int, dataset_id: str | None, kept_fingerprint: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """The facts this machine holds now (``None`` for each it does not); ``packages``, the versions installed
-    here, only where this machine holds the bank's run dir (so, most likely, recorded it)."""
+    here, only where this machine holds the bank's run dir (so, most likely, recorded it). The dataset's return
+    is read only from the very dataset the bank was made with: its fingerprint is the run dir's, or the one kept
+    in the facts; with neither, the return is not read (a kept value stays)."""
     jobs = job_seconds(work, name, seed)
+    fingerprint = run_dir_dataset_fingerprint(work, name, seed) or kept_fingerprint
     return {
-        "dataset_return": dataset_return(dataset_id) if dataset_id else None,
+        "dataset_fingerprint": fingerprint,
+        "dataset_return": dataset_return(dataset_id, fingerprint) if dataset_id and fingerprint else None,
         "compute": json.loads(c.read_text()) if (c := compute_file(work, name, seed)).is_file() else None,
         "job_seconds": jobs,
         **{live_history_key(r): live_history(work, name, seed, r) for r in live_rules_in(work)},
@@ -382,7 +396,7 @@ def update_facts(results: Path, tag: str, name: str, seed: int, work: Path, data
     if kept.get("bank_sha256") not in (None, sha):  # the bank was recorded again: its old facts are not its own
         say(f"{bank_file.name} changed since {path.name} was written: its kept facts are dropped")
         kept = {}
-    now = gather_facts(work, name, seed, dataset_id)
+    now = gather_facts(work, name, seed, dataset_id, kept.get("dataset_fingerprint"))
     merged = dict(kept)
     if sha is not None:
         merged["bank_sha256"] = sha
@@ -579,14 +593,24 @@ def rule_table(rule_list: list[str]) -> dict[str, Any]:
     return {r: (r, {}, r in stochastic) for r in rule_list}
 
 
-def dataset_return(dataset_id: str) -> float | None:
-    """Mean return of the dataset's complete episodes (the behaviour policy's value)."""
+def dataset_return(dataset_id: str, fingerprint: dict[str, Any] | None = None) -> float | None:
+    """Mean return of the dataset's complete episodes (the behaviour policy's value).
+
+    With ``fingerprint`` (``dataset_fingerprint`` of the dataset a bank was recorded on), ``None`` unless this
+    machine's dataset of that id is that dataset: a dataset rebuilt elsewhere under the same id is another one
+    (collection does not reproduce across machines), and its return is not the bank's.
+    """
     try:
         from sb3_active.data import load_dataset
 
         data = load_dataset(dataset_id)
     except Exception:  # noqa: BLE001 - the dataset may not be on this machine: the column is left out
         return None
+    if fingerprint is not None:
+        from sb3_active.online.fingerprints import dataset_fingerprint
+
+        if dataset_fingerprint(data).get("sha256") != fingerprint.get("sha256"):
+            return None
     ep = np.asarray(data.episode_ids)
     ended = (np.asarray(data.terminations) > 0) | (np.asarray(data.truncations) > 0)
     totals = np.bincount(ep, weights=np.asarray(data.rewards, dtype=np.float64))

@@ -84,7 +84,15 @@ def test_driver_end_to_end_and_resume(tmp_path, monkeypatch):
     assert len(facts["live_history"]) == 5 and facts["dataset_return"] == ds["dataset_return"] is not None
     assert facts["job_seconds"]["recording_jobs"] == 4
     assert facts["packages"]["stable_baselines3"] and facts["packages"]["torch"]  # what recorded the bank
+    assert facts["dataset_fingerprint"]["sha256"]  # the bank's dataset, from its run dir
     shutil.rmtree(work)
+    # a dataset of the same id that is not the bank's (rebuilt on another machine): its return is not taken
+    facts_file = results / "mini_suite_facts_tiny_seed0.json"
+    planted = dict(facts, dataset_return=123.0, dataset_fingerprint=dict(facts["dataset_fingerprint"], sha256="0" * 64))
+    facts_file.write_text(json.dumps(planted))
+    driver.main([*argv, "--stages", "analysis"])
+    assert json.loads(facts_file.read_text())["dataset_return"] == 123.0
+    facts_file.write_text(json.dumps(facts))
     shutil.rmtree(tmp_path / "minari")
     summary3 = driver.main([*argv, "--stages", "analysis"])
     ds3 = summary3["datasets"]["tiny"]["banks"][0]
