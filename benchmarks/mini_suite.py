@@ -403,7 +403,7 @@ def update_facts(results: Path, tag: str, name: str, seed: int, work: Path, data
     for key, value in now.items():
         if value is not None and value != kept.get(key):
             merged[key] = value
-            merged.setdefault("found", {})[key] = f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} in {work}"
+            merged.setdefault("found", {})[key] = f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} in {from_root(work)}"
     if merged != kept:
         results.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(merged, indent=1) + "\n")
