@@ -57,7 +57,8 @@ def main() -> None:
     again = timed_run(command, work, env)
     record = {
         "command": f".venv/bin/python benchmarks/demo_time.py --cores {args.cores}",
-        "demo_command": " ".join(command[3:]),
+        # as run from the repository root: no absolute path of this machine in the results
+        "demo_command": " ".join(os.path.relpath(c, REPO) if c.startswith(str(REPO)) else c for c in command[3:]),
         "cores": args.cores,
         "cpu_count": os.cpu_count(),
         "machine": platform.platform(),
