@@ -119,6 +119,13 @@ def test_rule_spec_normalises_once_and_round_trips() -> None:
     spec = RuleSpec("Active", {"window": 4})
     assert spec.name == "active" and dict(spec.params) == {"window": 4}
     assert repr(spec) == "RuleSpec('active', {'window': 4})"
+    import copy
+    import pickle
+
+    # a config holding a spec travels to worker processes and Ray tasks: it pickles, copies and hashes
+    assert pickle.loads(pickle.dumps(spec)) == spec == copy.deepcopy(spec)
+    assert hash(spec) == hash(RuleSpec("active", {"window": 4})) and RuleSpec("active") == RuleSpec("active", {})
+    assert RuleSpec("active") != spec
     with pytest.raises(TypeError):
         spec.params["window"] = 5  # read-only: a spec cannot drift after it was checked
     assert RuleSpec.from_dict(spec.to_dict()) == spec and spec.to_dict() == {"name": "active", "params": {"window": 4}}
@@ -143,6 +150,9 @@ def test_a_rule_name_is_case_insensitive_in_yaml_as_in_python(tmp_path: Path) ->
     config = load_config(_demo_yaml(tmp_path, "Active_Commit", "{evidence: 4}"))
     assert config.rule == "active_commit" and config.rule_spec == RuleSpec("active_commit", {"evidence": 4})
     assert config.to_dict()["rule"] == "active_commit" and config.rule_kwargs == {"evidence": 4}
+    import pickle
+
+    assert pickle.loads(pickle.dumps(config)) == config
 
 
 def test_active_o2o_takes_a_rule_spec_and_stores_it() -> None:

@@ -59,7 +59,7 @@ def rule_parameters(name: str) -> list[str]:
     return init_params(RULES[key])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class RuleSpec:
     """A selection rule as a config and a run dir hold it: its registered name and its parameters.
 
@@ -68,6 +68,9 @@ class RuleSpec:
     be one the rule's constructor takes. The parameter *values* are the rule's own to check: :meth:`build` (or
     :meth:`parse`, which builds once to check them) raises what its constructor raises.
 
+    A spec is immutable, hashable (with hashable parameter values), equal to any spec of the same rule and
+    parameters, and pickles (a config that holds one travels to worker processes and Ray tasks).
+
     :param name: a key of :data:`RULES`, any case
     :param params: keyword arguments of the rule's constructor; the ones left out take the rule's defaults
     :raises SelectionError: (a ``ValueError``) unknown name (lists the valid ones) or unknown parameter (lists the
@@ -75,23 +78,29 @@ class RuleSpec:
     """
 
     name: str
-    params: Mapping[str, Any] = field(default_factory=dict)
+    items: tuple[tuple[str, Any], ...] = field(repr=False)
 
-    def __post_init__(self) -> None:
-        if not isinstance(self.name, str):
-            raise SelectionError(f"a selection rule's name must be a string, got {self.name!r}.")
-        if not isinstance(self.params, Mapping):
-            raise SelectionError(f"a selection rule's parameters must be a mapping, got {self.params!r}.")
-        key = self.name.lower()
+    def __init__(self, name: str, params: Mapping[str, Any] | None = None) -> None:
+        if not isinstance(name, str):
+            raise SelectionError(f"a selection rule's name must be a string, got {name!r}.")
+        params = {} if params is None else params
+        if not isinstance(params, Mapping):
+            raise SelectionError(f"a selection rule's parameters must be a mapping, got {params!r}.")
+        key = name.lower()
         valid = rule_parameters(key)
-        unknown = sorted(set(self.params) - set(valid))
+        unknown = sorted(set(params) - set(valid))
         if unknown:
             raise SelectionError(
                 f"selection rule {key!r} has no parameter(s) {', '.join(map(str, unknown))}; "
                 f"valid parameters: {', '.join(valid) if valid else 'none'}."
             )
         object.__setattr__(self, "name", key)
-        object.__setattr__(self, "params", MappingProxyType(dict(self.params)))
+        object.__setattr__(self, "items", tuple(sorted(params.items())))
+
+    @property
+    def params(self) -> Mapping[str, Any]:
+        """The parameters given (read-only; the others take the rule's defaults)."""
+        return MappingProxyType(dict(self.items))
 
     @classmethod
     def parse(cls, rule: str | RuleSpec | SelectionRule, params: Mapping[str, Any] | None = None) -> RuleSpec:
