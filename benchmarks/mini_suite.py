@@ -323,7 +323,7 @@ def live_history_key(rule: str) -> str:
     return "live_history" if rule == STUDY_RULE else f"live_history_{rule}"
 
 
-def live_history(work: Path, name: str, seed: int, rule: str = "active") -> list[dict[str, Any]] | None:
+def live_history(work: Path, name: str, seed: int, rule: str = STUDY_RULE) -> list[dict[str, Any]] | None:
     """The live ``rule`` run's history (what the live == replay check reads), ``None`` while there is none."""
     state_file = live_root(work, rule) / name / f"seed_{seed}" / "online" / "state.json"
     if not state_file.is_file():
@@ -457,7 +457,7 @@ def stage_live(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, w
 
 
 def live_check(
-    facts: dict[str, Any], name: str, seed: int, bank: Any, replayed: Any, rule: str = "active"
+    facts: dict[str, Any], name: str, seed: int, bank: Any, replayed: Any, rule: str = STUDY_RULE
 ) -> dict[str, Any] | None:
     """The live ``rule`` run of bank seed ``seed`` (its history kept in ``facts``) against ``replayed``, the replay
     of ``rule`` on its bank with the live run's seed, re-checked at every analysis; ``None`` while there is no live
@@ -836,6 +836,11 @@ def per_seed_means(table: dict[str, dict[str, list[np.ndarray]]], name: str, rul
     return [float(np.nanmean(a)) for a in table.get(name, {}).get(rule, [])]
 
 
+def _carrier(best: float, fts: float) -> str:
+    """What carries the score: choosing among the pretrained policies, or fine-tuning one of them."""
+    return "choosing (best)" if best > fts else "fine-tuning (fts)"
+
+
 def paper_way(tables: dict[str, Any], summary: dict[str, Any]) -> dict[str, Any]:
     """Table 1 the paper's way, per dataset: for each of the paper's rules, ours (mean over subsets, then mean ± std
     over bank seeds; the CI over subsets, bank seeds pooled) beside the paper's value where it has the dataset; and
@@ -855,9 +860,8 @@ def paper_way(tables: dict[str, Any], summary: dict[str, Any]) -> dict[str, Any]
                           "paper": None if paper is None else paper.get(rule)}
         carries = None
         if "best" in rows and "fts" in rows:
-            ours = "choosing (best)" if rows["best"]["mean_over_seeds"] > rows["fts"]["mean_over_seeds"] else \
-                "fine-tuning (fts)"
-            theirs = None if paper is None else ("choosing (best)" if paper["best"] > paper["fts"] else "fine-tuning (fts)")
+            ours = _carrier(rows["best"]["mean_over_seeds"], rows["fts"]["mean_over_seeds"])
+            theirs = None if paper is None else _carrier(paper["best"], paper["fts"])
             carries = {"ours": ours, "paper": theirs, "agree": None if theirs is None else ours == theirs,
                        "best_minus_fts": rows["best"]["mean_over_seeds"] - rows["fts"]["mean_over_seeds"],
                        "paper_best_minus_fts": None if paper is None else paper["best"] - paper["fts"]}

@@ -155,7 +155,7 @@ def test_a_rule_name_is_case_insensitive_in_yaml_as_in_python(tmp_path: Path) ->
     assert pickle.loads(pickle.dumps(config)) == config
 
 
-def test_active_o2o_takes_a_rule_spec_and_stores_it() -> None:
+def test_active_o2o_takes_a_rule_spec_and_stores_it(monkeypatch) -> None:
     import gymnasium as gym
     from stable_baselines3 import SAC
 
@@ -169,3 +169,8 @@ def test_active_o2o_takes_a_rule_spec_and_stores_it() -> None:
         assert selector.config["rule"] == {"name": "ucb", "params": {"c": 2.0, "window": 3}}
     finally:
         selector.close()
+    built = []
+    original = RuleSpec.build
+    monkeypatch.setattr(RuleSpec, "build", lambda self: built.append(self) or original(self))
+    ActiveO2O(models, env="Pendulum-v1", rule="UCB", rule_kwargs={"c": 2.0}, train_steps=10, eval_steps=10).close()
+    assert built == [RuleSpec("ucb", {"c": 2.0})]  # a name is built once: names checked by the spec, values there

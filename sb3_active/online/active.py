@@ -84,7 +84,9 @@ def _build_rule(
         if isinstance(rule, SelectionRule) and not params:
             RuleSpec.parse(rule)  # a registered rule: the run dir stores it by name and builds it on resume
             return rule
-        return RuleSpec.parse(rule, params).build()
+        if isinstance(rule, RuleSpec):
+            return RuleSpec.parse(rule, params).build()  # refuses params beside a spec
+        return RuleSpec(rule, params).build()  # names checked by the spec, values by the one build
     except (TypeError, ValueError) as exc:  # SelectionError, or a builtin error of a rule's own constructor
         raise LineageError(f"rule={rule!r} with {params or 'no parameters'}: {exc} Fix: pass a valid rule name "
                            "and its parameters (sb3_active.selection.rules.RULES).") from None
