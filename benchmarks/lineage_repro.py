@@ -22,7 +22,9 @@ same dataset, this machine) and compares the two recordings bit for bit: the cod
     python benchmarks/lineage_repro.py --dataset reacher-medium --reference-code 00b7d55
     python benchmarks/lineage_repro.py --dataset inverted-double-pendulum-medium --bank-seed 1
 
-Re-running resumes (the run dir is kept under ``--work``); ``--fresh`` starts over.
+Options this script does not know go to ``mini_suite.py`` (the bank's own scale options, e.g. ``--train-steps
+200`` for Hopper's seed-0 bank). Re-running resumes (the run dirs are kept under ``--work``); ``--fresh`` starts
+over.
 """
 
 from __future__ import annotations
@@ -162,26 +164,22 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--bank-seed", type=int, default=0)
     p.add_argument("--tag", default="mini_suite", help="prefix of the committed result files")
     p.add_argument("--behavior-dir", default=str(ROOT.parent / "shared" / "behavior"))
-    p.add_argument("--train-steps", type=int, default=None, help="as the bank's run (Hopper seed 0: 200)")
     p.add_argument("--work", default=str(ROOT / "benchmarks" / "work" / "lineage_repro"))
     p.add_argument("--results", default=str(ROOT / "benchmarks" / "results"))
     p.add_argument("--fresh", action="store_true", help="delete this dataset's run dirs first")
     p.add_argument("--reference-code", metavar="REV", default=None,
                    help="also record the lineage with the code of commit REV (same dataset) and compare")
-    args = p.parse_args(argv)
+    args, study_options = p.parse_known_args(argv)  # the rest: mini_suite's scale options, as the bank's run had
     results = Path(args.results)
-    bank_file = mini_suite.result_bank_path(results, args.tag, args.dataset, args.bank_seed)
+    spec = mini_suite.DatasetSpec.parse(args.dataset)
+    bank_file = mini_suite.result_bank_path(results, args.tag, spec.name, args.bank_seed)
     if not bank_file.is_file():
         raise SystemExit(f"{bank_file} does not exist: --dataset / --bank-seed must name a committed bank")
     bank = json.loads(bank_file.read_text())
-    facts_file = mini_suite.facts_path(results, args.tag, args.dataset, args.bank_seed)
+    facts_file = mini_suite.facts_path(results, args.tag, spec.name, args.bank_seed)
     facts = json.loads(facts_file.read_text()) if facts_file.is_file() else {}
 
-    study_argv = ["--datasets", args.dataset, "--behavior-dir", args.behavior_dir]
-    if args.train_steps is not None:
-        study_argv += ["--train-steps", str(args.train_steps)]
-    study = mini_suite.parse_args(study_argv)
-    spec = mini_suite.DatasetSpec.parse(args.dataset)
+    study = mini_suite.parse_args(["--datasets", args.dataset, "--behavior-dir", args.behavior_dir, *study_options])
     config = one_candidate_config(spec, bank, study)
     body = next(iter(config.values()))
     if body["train_steps"] != bank["train_steps"] or body["eval_steps"] != bank["eval_steps"]:
