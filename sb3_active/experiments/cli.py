@@ -174,8 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Pretrain the candidates if needed, then fine-tune each one alone for N = budget // (train_steps + "
             "eval_steps) iterations, recording its value after every iteration: one parallel job per "
-            "candidate, each saved as soon as it finishes (re-running resumes). The bank is written to "
-            "RUN_DIR/NAME/seed_s/bank/bank.json; replay rules on it with `sb3-active replay`."
+            "candidate, each saved as soon as it finishes (re-running resumes; a candidate whose lineage is "
+            "recorded is not pretrained). The bank is written to RUN_DIR/NAME/seed_s/bank/bank.json; replay "
+            "rules on it with `sb3-active replay`."
         ),
         epilog=_EPILOG,
     )
@@ -188,6 +189,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="E",
         help="also record a more accurate value of every policy over E episodes (the bank's true values, used "
         "for scoring; for stochastic starts, fixed_reset_seed: null)",
+    )
+    p.add_argument(
+        "--allow-other-datasets",
+        action="store_true",
+        help="keep lineage records made on another dataset than the run dir's (records copied in from another "
+        "machine's run dir, whose collection gave other numbers); the bank says so in its metadata "
+        "(mixed_datasets). Without it such records are recorded again",
     )
     p.set_defaults(func=_bank)
 
@@ -297,7 +305,9 @@ def _report(args: argparse.Namespace) -> int:
 def _bank(args: argparse.Namespace) -> int:
     from sb3_active.experiments.build import validate_candidates
     from sb3_active.experiments.layout import lock_seed_dir, prepare_run_dir, run_paths
-    from sb3_active.experiments.stages import ensure_dataset, pretrain_candidates, record_bank
+    from sb3_active.experiments.stages import ensure_dataset, online_plan, pretrain_candidates, record_bank
+    from sb3_active.experiments.stages.bank import recorded_lineages
+    from sb3_active.online.fingerprints import dataset_fingerprint
 
     config = _load(args)
     seeds = args.seed or list(config.seeds)
@@ -309,8 +319,12 @@ def _bank(args: argparse.Namespace) -> int:
         paths = run_paths(config, seed, args.run_dir)
         lock = locks[seed]
         prepare_run_dir(config, paths, seed, data)
+        n = args.n_iterations or online_plan(config, data).n_iterations
+        done = recorded_lineages(config, seed, paths, n, args.true_eval_episodes, dataset_fingerprint(data)["sha256"],
+                                 args.allow_other_datasets)
         pretrain_candidates(
-            config, seed, paths, progress_bar=not args.no_progress, data=data, **_parallel_kwargs(args)
+            config, seed, paths, progress_bar=not args.no_progress, data=data,
+            skip=[config.candidates[i].name for i in done], **_parallel_kwargs(args)
         )
         bank = record_bank(
             config,
@@ -320,6 +334,7 @@ def _bank(args: argparse.Namespace) -> int:
             n_iterations=args.n_iterations,
             true_eval_episodes=args.true_eval_episodes,
             progress_bar=not args.no_progress,
+            allow_other_datasets=args.allow_other_datasets,
             **_parallel_kwargs(args),
         )
         lock.release()

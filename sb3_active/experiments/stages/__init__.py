@@ -13,11 +13,12 @@ from __future__ import annotations
 
 from sb3_active.experiments.stages.bank import record_bank, record_lineage_job
 from sb3_active.experiments.stages.dataset import ensure_dataset, wrapped_data
-from sb3_active.experiments.stages.online import load_pretrained, online_plan, select
+from sb3_active.experiments.stages.online import check_pretrained, load_pretrained, online_plan, select
 from sb3_active.experiments.stages.pretrain import pretrain_candidate, pretrain_candidates
 from sb3_active.experiments.stages.run import run_experiment
 
 __all__ = [
+    "check_pretrained",
     "ensure_dataset",
     "load_pretrained",
     "online_plan",

@@ -15,10 +15,10 @@ from sb3_active.experiments.layout import RunPaths, write_json
 from sb3_active.experiments.parallel import Job
 from sb3_active.experiments.stages.dataset import dataset_ref, load_job_data
 from sb3_active.experiments.stages.jobs import run_stage_jobs
-from sb3_active.experiments.stages.online import load_pretrained, online_plan
+from sb3_active.experiments.stages.online import check_pretrained, online_plan
 from sb3_active.experiments.stages.progress import progress_callback, say
 
-__all__ = ["record_bank", "record_lineage_job"]
+__all__ = ["record_bank", "record_lineage_job", "recorded_lineage", "recorded_lineages"]
 
 
 def record_lineage_job(
@@ -32,6 +32,7 @@ def record_lineage_job(
     tensorboard_log: str | None = None,
     true_eval_episodes: int | None = None,
     progress: Callable[[int], None] | None = None,
+    dataset_sha256: str | None = None,
 ) -> dict[str, Any]:
     """Job: fine-tune one pretrained candidate alone for ``n_iterations`` and record its values.
 
@@ -81,9 +82,65 @@ def record_lineage_job(
         "seconds": time.perf_counter() - start,
         "values": [float(x) for x in result.values],
         "true_values": None if result.true_values is None else [float(x) for x in result.true_values],
+        "dataset_sha256": dataset_sha256,
     }
     write_json(Path(out_path), record)
     return record
+
+
+def recorded_lineage(
+    config: ExperimentConfig,
+    index: int,
+    seed: int,
+    paths: RunPaths,
+    n_iterations: int,
+    true_eval_episodes: int | None,
+    dataset_sha256: str,
+    allow_other_datasets: bool = False,
+) -> dict[str, Any] | None:
+    """The finished record of lineage ``index`` in ``paths``, ``None`` when it must be recorded (again): none,
+    unreadable, of another candidate / N / seed / evaluation, or made on another dataset (unless allowed)."""
+    from sb3_active.errors import RunDirError
+    from sb3_active.storage import read_json_file
+
+    candidate, out = config.candidates[index], paths.bank / f"lineage_{index:03d}.json"
+    if not out.is_file():
+        return None
+    try:  # a record that does not read back (a kill, a full disk, an edit) is recorded again
+        rec = read_json_file(out, f"curve-bank record of lineage '{candidate.name}'", keys=("values",))
+        if not isinstance(rec["values"], list) or not all(isinstance(v, int | float) for v in rec["values"]):
+            raise RunDirError(f"'{out}' holds non-numeric values")
+    except RunDirError as exc:
+        say(f"{exc} It is recorded again.")
+        return None
+    same = (rec.get("name"), rec.get("n_iterations"), rec.get("seed"), rec.get("true_eval_episodes"))
+    if same != (candidate.name, n_iterations, seed, true_eval_episodes):
+        return None
+    other = rec.get("dataset_sha256") not in (None, dataset_sha256)
+    if other and not allow_other_datasets:
+        say(f"{out} was recorded on another dataset (SHA-256 {str(rec['dataset_sha256'])[:12]}, this run dir's "
+            f"{dataset_sha256[:12]}): it is recorded again (allow_other_datasets keeps it).")
+        return None
+    return rec
+
+
+def recorded_lineages(
+    config: ExperimentConfig,
+    seed: int,
+    paths: RunPaths,
+    n_iterations: int,
+    true_eval_episodes: int | None,
+    dataset_sha256: str,
+    allow_other_datasets: bool = False,
+) -> dict[int, dict[str, Any]]:
+    """``{index: record}`` of the lineages of ``paths`` that need no recording (:func:`recorded_lineage`)."""
+    out = {}
+    for i in range(len(config.candidates)):
+        rec = recorded_lineage(config, i, seed, paths, n_iterations, true_eval_episodes, dataset_sha256,
+                               allow_other_datasets)
+        if rec is not None:
+            out[i] = rec
+    return out
 
 
 def record_bank(
@@ -97,41 +154,38 @@ def record_bank(
     n_iterations: int | None = None,
     true_eval_episodes: int | None = None,
     progress_bar: bool = True,
+    allow_other_datasets: bool = False,
 ) -> Path:
     """Record a curve bank: every candidate fine-tuned alone for N iterations (resumable, parallel).
+
+    Each lineage's record (``bank/lineage_<i>.json``) keeps the SHA-256 of the dataset it was recorded on.
+    Only the candidates whose lineage is not recorded yet need to be pretrained.
 
     :param true_eval_episodes: also record, for every policy, a more accurate value over this many
         episodes (the bank's ``true_values``, used for scoring; the stochastic-start evaluation mode). These
         evaluations are not charged to any budget.
+    :param allow_other_datasets: keep lineage records made on another dataset than this run dir's (records
+        carried in from a run dir of another machine, where the same collection gave other numbers); the
+        bank then says so (``metadata["mixed_datasets"]``, and each lineage's dataset hash). Without it such a
+        record is recorded again.
 
     :return: path of ``bank.json``
     """
+    from sb3_active.online.fingerprints import dataset_fingerprint
     from sb3_active.selection.bank import CurveBank
 
     plan = online_plan(config, data)
     eval_cost = plan.eval_cost
     n = plan.n_iterations if n_iterations is None else int(n_iterations)
-    load_pretrained(config, paths, data, names=[])  # checks every candidate is pretrained
+    dataset_sha = dataset_fingerprint(data)["sha256"]
+    done = recorded_lineages(config, seed, paths, n, true_eval_episodes, dataset_sha, allow_other_datasets)
+    check_pretrained(config, paths, [c.name for i, c in enumerate(config.candidates) if i not in done])
 
     def out_path(i: int) -> Path:
         return paths.bank / f"lineage_{i:03d}.json"
 
     def finished(i: int) -> dict[str, Any] | None:
-        candidate, out = config.candidates[i], out_path(i)
-        if not out.is_file():
-            return None
-        from sb3_active.errors import RunDirError
-        from sb3_active.storage import read_json_file
-
-        try:  # a record that does not read back (a kill, a full disk, an edit) is recorded again
-            rec = read_json_file(out, f"curve-bank record of lineage '{candidate.name}'", keys=("values",))
-            if not isinstance(rec["values"], list) or not all(isinstance(v, int | float) for v in rec["values"]):
-                raise RunDirError(f"'{out}' holds non-numeric values")
-        except RunDirError as exc:
-            say(f"{exc} It is recorded again.")
-            rec = {}
-        same = (rec.get("name"), rec.get("n_iterations"), rec.get("seed"), rec.get("true_eval_episodes"))
-        return rec if same == (candidate.name, n, seed, true_eval_episodes) else None
+        return recorded_lineage(config, i, seed, paths, n, true_eval_episodes, dataset_sha, allow_other_datasets)
 
     def make_job(i: int) -> tuple[Job, int]:
         candidate = config.candidates[i]
@@ -148,6 +202,7 @@ def record_bank(
                 "out_path": str(out_path(i).resolve()),
                 "tensorboard_log": str((paths.tensorboard / "bank").resolve()),
                 "true_eval_episodes": true_eval_episodes,
+                "dataset_sha256": dataset_sha,
             },
         )
         return job, n * config.train_steps
@@ -174,6 +229,9 @@ def record_bank(
     if pseudo_value is None:  # measured exactly as the live ActiveO2O run measures it, once per run dir
         pseudo_value = _bank_pseudo_value(config, int(seed), paths, data)
     has_true = all(r.get("true_values") is not None for r in records)  # type: ignore[union-attr]
+    # a record without a dataset hash predates that field: it was made in this run dir, on its dataset
+    lineage_sha = [r.get("dataset_sha256") or dataset_sha for r in records]  # type: ignore[union-attr]
+    mixed = any(sha != dataset_sha for sha in lineage_sha)
     bank = CurveBank(
         values=[r["values"] for r in records],  # type: ignore[index]
         true_values=[r["true_values"] for r in records] if has_true else None,  # type: ignore[index]
@@ -189,6 +247,9 @@ def record_bank(
             "experiment": config.name,
             "config_file": config.path,
             "seed": int(seed),
+            "dataset_sha256": dataset_sha,
+            # lineages carried in from another run dir whose dataset differs (allow_other_datasets): which
+            **({"mixed_datasets": True, "lineage_dataset_sha256": lineage_sha} if mixed else {}),
             **({} if config.eval_episodes is None else {"eval_episodes": config.eval_episodes}),
             # the live run evaluated every π⁰ first: replay it with replay(..., evaluate_pretrained=True)
             **({"evaluate_pretrained": True} if config.evaluate_pretrained else {}),

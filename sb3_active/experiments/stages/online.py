@@ -3,6 +3,7 @@ fine-tune, and ``select`` (``ActiveO2O`` started or resumed in the run dir's ``o
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from typing import Any
 
 from sb3_active.errors import ExperimentError
@@ -12,7 +13,7 @@ from sb3_active.experiments.stages.progress import say
 from sb3_active.selection.budget import OnlinePlan
 from sb3_active.selection.rules import SelectionRule
 
-__all__ = ["load_pretrained", "online_plan", "select"]
+__all__ = ["check_pretrained", "load_pretrained", "online_plan", "select"]
 
 
 def online_plan(config: ExperimentConfig, data: Any, rule: SelectionRule | None = None) -> OnlinePlan:
@@ -39,6 +40,19 @@ def online_plan(config: ExperimentConfig, data: Any, rule: SelectionRule | None 
     )
 
 
+def check_pretrained(config: ExperimentConfig, paths: RunPaths, names: Collection[str] | None = None) -> None:
+    """Raise ``ExperimentError`` naming the candidates of ``names`` (default: all) not pretrained in ``paths``."""
+    missing = [
+        c.name for c in config.candidates
+        if (names is None or c.name in names) and not paths.model_path(c.name).is_file()
+    ]
+    if missing:
+        raise ExperimentError(
+            f"{paths.root}: candidates not pretrained yet: {', '.join(missing)}. "
+            f"Fix: run `sb3-active pretrain {config.path}` (or `sb3-active run`) first."
+        )
+
+
 def load_pretrained(config: ExperimentConfig, paths: RunPaths, data: Any, names: list[str] | None = None) -> dict[str, Any]:
     """Load the pretrained candidates of a run dir, ready to fine-tune (offline data attached).
 
@@ -47,12 +61,7 @@ def load_pretrained(config: ExperimentConfig, paths: RunPaths, data: Any, names:
     from sb3_active.offline import set_offline_data
 
     registry = algorithm_registry()
-    missing = [c.name for c in config.candidates if not paths.model_path(c.name).is_file()]
-    if missing:
-        raise ExperimentError(
-            f"{paths.root}: candidates not pretrained yet: {', '.join(missing)}. "
-            f"Fix: run `sb3-active pretrain {config.path}` (or `sb3-active run`) first."
-        )
+    check_pretrained(config, paths)
     env = data.make_env(eval=False, fixed_reset_seed=config.fixed_reset_seed)
     models: dict[str, Any] = {}
     for candidate in config.candidates:

@@ -4,7 +4,7 @@ committed (``candidate.json``) as its job returns; a candidate already pretraine
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from typing import Any
 
 from sb3_active.errors import ExperimentError
@@ -18,6 +18,9 @@ from sb3_active.experiments.stages.online import online_plan
 from sb3_active.experiments.stages.progress import progress_callback, say
 
 __all__ = ["pretrain_candidate", "pretrain_candidates"]
+
+#: the stage's result for a candidate of ``skip`` that is not pretrained (left out of the returned summaries)
+NOT_NEEDED: dict[str, Any] = {"not_needed": True}
 
 
 def pretrain_candidate(
@@ -111,12 +114,15 @@ def pretrain_candidates(
     address: str | None = None,
     progress_bar: bool = True,
     data: Any = None,
+    skip: Collection[str] = (),
 ) -> list[dict[str, Any]]:
     """Pretrain every candidate not yet pretrained in ``paths``, in parallel jobs.
 
     :param data: the experiment's data as :func:`ensure_dataset` returns it (wrapped), to plan the online
         stage's N with; ``None``: loaded (and wrapped) here when a candidate needs pretraining
-    :return: one summary per candidate (config order), ``"skipped": True`` for those already done
+    :param skip: names of candidates that need no pretraining (a curve bank's recorded lineages)
+    :return: one summary per candidate (config order) that is pretrained or was pretrained now, ``"skipped":
+        True`` for those already done; none for the candidates of ``skip`` not pretrained
     """
     fine_tune_horizon: int | None = None  # N · train_steps, planned once for the jobs that need it
 
@@ -124,7 +130,7 @@ def pretrain_candidates(
         candidate = config.candidates[i]
         info_path = paths.candidate_file(candidate.name)
         if not _pretrained(paths, candidate.name):
-            return None
+            return NOT_NEEDED if candidate.name in skip else None
         info = read_candidate(paths, candidate.name)
         if pretrain_view(info.get("spec")) != pretrain_view(candidate.to_dict()):
             raise ExperimentError(
@@ -164,10 +170,12 @@ def pretrain_candidates(
         return {**summary, "skipped": False}, candidate.name
 
     def announce(n_jobs: int) -> None:
-        done = len(config.candidates) - n_jobs
+        unneeded = sum(1 for c in config.candidates if c.name in skip and not _pretrained(paths, c.name))
+        done = len(config.candidates) - n_jobs - unneeded
         say(
             f"Pretraining {n_jobs} of {len(config.candidates)} candidates"
             + (f" ({done} already pretrained in {paths.candidates})" if done else "")
+            + (f" ({unneeded} not needed: their curve-bank lineages are recorded)" if unneeded else "")
             + (f" on backend '{backend}'" if n_jobs else "")
         )
 
@@ -183,4 +191,4 @@ def pretrain_candidates(
         workers=workers,
         address=address,
     )
-    return [s for s in summaries if s is not None]
+    return [s for s in summaries if s is not None and s is not NOT_NEEDED]

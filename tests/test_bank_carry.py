@@ -1,0 +1,88 @@
+"""A curve bank carried across run dirs (another machine's lineages): a recorded lineage needs no pretraining, each
+record keeps its dataset's SHA-256, and a record made on another dataset is recorded again unless
+--allow-other-datasets keeps it (the bank then says it mixes datasets)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import tiny_experiment_yaml
+
+from sb3_active.experiments.cli import main
+from sb3_active.selection.bank import CurveBank
+
+TINY = tiny_experiment_yaml("test/pendulum/tiny-carry-v0", pretrain_steps=20, budget=900, seeds="[0]")
+
+
+def bank_args(config: Path, run_dir: str, *extra: str) -> list[str]:
+    return ["bank", str(config), "--run-dir", run_dir, "--workers", "0", "--no-progress", *extra]
+
+
+@pytest.fixture
+def recorded(tmp_path: Path, monkeypatch) -> tuple[Path, Path]:
+    """A config and the bank dir of its first recording, in run dir ``a``."""
+    monkeypatch.chdir(tmp_path)
+    config = tmp_path / "tiny.yml"
+    config.write_text(textwrap.dedent(TINY))
+    assert main(bank_args(config, "a")) == 0
+    return config, tmp_path / "a" / "tiny" / "seed_0" / "bank"
+
+
+def carry(bank_dir: Path, run_dir: Path, indices: list[int], sha: str | None = None) -> Path:
+    """Copy lineage records of ``bank_dir`` into run dir ``run_dir`` (optionally stamped with another dataset)."""
+    target = run_dir / "tiny" / "seed_0" / "bank"
+    target.mkdir(parents=True)
+    for i in indices:
+        rec = json.loads((bank_dir / f"lineage_{i:03d}.json").read_text())
+        if sha is not None:
+            rec["dataset_sha256"] = sha
+        (target / f"lineage_{i:03d}.json").write_text(json.dumps(rec))
+    return target
+
+
+def test_a_carried_lineage_is_kept_and_its_candidate_not_pretrained(recorded, capsys):
+    config, bank_a = recorded
+    first = CurveBank.load(bank_a / "bank.json")
+    sha = first.metadata["dataset_sha256"]
+    assert len(sha) == 64 and "mixed_datasets" not in first.metadata
+    assert all(json.loads((bank_a / f"lineage_{i:03d}.json").read_text())["dataset_sha256"] == sha for i in (0, 1))
+    capsys.readouterr()
+
+    target = carry(bank_a, config.parent / "b", [0])
+    assert main(bank_args(config, "b")) == 0
+    err = capsys.readouterr().err
+    assert "Pretraining 1 of 2 candidates (1 not needed: their curve-bank lineages are recorded)" in err
+    assert "Recording 1 of 2 lineages" in err
+    seed_dir = target.parent
+    assert not (seed_dir / "candidates" / "td3bc" / "model.zip").exists()  # lineage 0's candidate: not pretrained
+    assert (seed_dir / "candidates" / "iql" / "model.zip").is_file()
+    second = CurveBank.load(target / "bank.json")
+    # same dataset, same code, same machine: the lineage recorded here equals the first run's, bit for bit
+    np.testing.assert_array_equal(second.values, first.values)
+    assert second.metadata["dataset_sha256"] == sha and "mixed_datasets" not in second.metadata
+
+
+def test_a_lineage_of_another_dataset_is_recorded_again_unless_allowed(recorded, capsys):
+    config, bank_a = recorded
+    first = CurveBank.load(bank_a / "bank.json")
+    other = "0" * 64
+    target = carry(bank_a, config.parent / "c", [0], sha=other)
+    capsys.readouterr()
+    assert main(bank_args(config, "c")) == 0
+    err = capsys.readouterr().err
+    assert "was recorded on another dataset (SHA-256 000000000000" in err and "Recording 2 of 2 lineages" in err
+    assert json.loads((target / "lineage_000.json").read_text())["dataset_sha256"] == first.metadata["dataset_sha256"]
+
+    shutil.rmtree(config.parent / "d", ignore_errors=True)
+    target = carry(bank_a, config.parent / "d", [0], sha=other)
+    assert main(bank_args(config, "d", "--allow-other-datasets")) == 0
+    assert "Recording 1 of 2 lineages" in capsys.readouterr().err
+    mixed = CurveBank.load(target / "bank.json")
+    assert mixed.metadata["mixed_datasets"] is True
+    assert mixed.metadata["lineage_dataset_sha256"] == [other, first.metadata["dataset_sha256"]]
+    np.testing.assert_array_equal(mixed.values, first.values)
