@@ -86,3 +86,19 @@ def test_a_lineage_of_another_dataset_is_recorded_again_unless_allowed(recorded,
     assert mixed.metadata["mixed_datasets"] is True
     assert mixed.metadata["lineage_dataset_sha256"] == [other, first.metadata["dataset_sha256"]]
     np.testing.assert_array_equal(mixed.values, first.values)
+
+
+def test_bank_trains_its_behaviour_policy_into_the_run_dir(tmp_path: Path, monkeypatch):
+    """As `run`: RUN_DIR/NAME/behavior_policy.zip (what a carried bank takes along to rebuild its dataset)."""
+    monkeypatch.chdir(tmp_path)
+    yaml_text = textwrap.dedent(tiny_experiment_yaml("test/pendulum/tiny-carry-trained-v0", pretrain_steps=10,
+                                                     budget=600, seeds="[0]"))
+    trained = ("collect: {policy: train, n_steps: 150, seed: 0, train: {algo: sac, steps: 120, "
+               "hyperparams: {learning_starts: 100, policy_kwargs: 'dict(net_arch=[8])'}}}")
+    yaml_text = yaml_text.replace("collect: {policy: random, n_steps: 400, seed: 0}", trained)
+    assert trained in yaml_text
+    config = tmp_path / "trained.yml"
+    config.write_text(yaml_text)
+    assert main(bank_args(config, "r")) == 0
+    assert (tmp_path / "r" / "tiny" / "behavior_policy.zip").is_file()
+    assert not (tmp_path / "runs").exists()

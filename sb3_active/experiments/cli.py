@@ -303,6 +303,8 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _bank(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from sb3_active.experiments.build import validate_candidates
     from sb3_active.experiments.layout import lock_seed_dir, prepare_run_dir, run_paths
     from sb3_active.experiments.stages import ensure_dataset, online_plan, pretrain_candidates, record_bank
@@ -313,7 +315,9 @@ def _bank(args: argparse.Namespace) -> int:
     seeds = args.seed or list(config.seeds)
     # one process per seed folder, locked before the dataset is collected (the kernel drops a lock on exit)
     locks = {seed: lock_seed_dir(run_paths(config, seed, args.run_dir), "sb3-active bank") for seed in seeds}
-    data = ensure_dataset(config, behavior_policy=args.behavior_policy, progress_bar=not args.no_progress)
+    # a trained behaviour policy goes where `run` puts it: RUN_DIR/NAME/behavior_policy.zip
+    data = ensure_dataset(config, behavior_policy=args.behavior_policy, behavior_dir=Path(args.run_dir) / config.name,
+                          progress_bar=not args.no_progress)
     validate_candidates(config, data)  # every candidate's values, before any candidate is trained
     for seed in seeds:
         paths = run_paths(config, seed, args.run_dir)
