@@ -410,13 +410,107 @@ def update_facts(results: Path, tag: str, name: str, seed: int, work: Path, data
     return merged
 
 
+# ------------------------------------------------------------------------------------------ carrying a bank
+def carry_path(carry: Path, name: str, seed: int) -> Path:
+    """``CARRY/<name>_seed<s>/``: what a bank recorded so far, committed so that a session on another machine
+    goes on with it (this project's work dirs die with their machine)."""
+    return carry / f"{name}_seed{seed}"
+
+
+def behavior_checkpoint(work: Path, name: str) -> Path | None:
+    """The behaviour policy the bank's CLI trained for dataset ``name`` (``policy: train``), if any: in the run
+    dir's root (``sb3-active bank`` trains it there), or in ``./runs/<name>`` of this checkout (where the CLI put it
+    before; a bank recorded from another checkout by such a version: copy it into ``WORK/runs/<name>/``)."""
+    for path in (work / "runs" / name / "behavior_policy.zip", ROOT / "runs" / name / "behavior_policy.zip"):
+        if path.is_file():
+            return path
+    return None
+
+
+def carry_manifest(work: Path, name: str, seed: int, records: list[str], behavior: Path | None) -> dict[str, Any]:
+    cpu = next((line.split(":", 1)[1].strip() for line in _read_lines(Path("/proc/cpuinfo"))
+                if line.startswith("model name")), None)
+    return {
+        "dataset": name, "seed": seed, "lineages": records,
+        "dataset_fingerprint": run_dir_dataset_fingerprint(work, name, seed),
+        "behavior_policy": None if behavior is None else {
+            "file": "behavior_policy.zip", "sha256": hashlib.sha256(behavior.read_bytes()).hexdigest()},
+        "saved": {**machine_meta(), "cpu": cpu}, "packages": package_versions(),
+    }
+
+
+def _read_lines(path: Path) -> list[str]:
+    try:
+        return path.read_text().splitlines()
+    except OSError:
+        return []
+
+
+def stage_carry(spec: DatasetSpec, args: argparse.Namespace, work: Path, results: Path) -> None:
+    """Save what each bank of ``spec`` has recorded so far into ``--carry`` (its finished lineage records, each
+    stamped with its dataset's SHA-256; a behaviour policy trained here; a manifest), to commit while a bank runs
+    longer than a session; a bank already in ``results`` has its carried state removed."""
+    carry = Path(args.carry)
+    for seed in args.bank_seeds:
+        dest = carry_path(carry, spec.name, seed)
+        if result_bank_path(results, args.tag, spec.name, seed).is_file():
+            if dest.is_dir():
+                shutil.rmtree(dest)
+                say(f"bank {spec.name} seed {seed} is in {from_root(results)}: its carried state {from_root(dest)} is removed")
+            continue
+        bank_dir = work / "runs" / spec.name / f"seed_{seed}" / "bank"
+        fingerprint = run_dir_dataset_fingerprint(work, spec.name, seed)
+        behavior = behavior_checkpoint(work, spec.name)
+        records = sorted(bank_dir.glob("lineage_*.json"))
+        if not records and behavior is None:
+            say(f"bank {spec.name} seed {seed}: nothing recorded yet to carry")
+            continue
+        dest.mkdir(parents=True, exist_ok=True)
+        for path in records:
+            rec = json.loads(path.read_text())
+            if rec.get("dataset_sha256") is None and fingerprint is not None:  # recorded before records kept it
+                rec["dataset_sha256"] = fingerprint["sha256"]
+            (dest / path.name).write_text(json.dumps(rec, indent=1) + "\n")
+        if behavior is not None:
+            shutil.copyfile(behavior, dest / "behavior_policy.zip")
+        manifest = carry_manifest(work, spec.name, seed, [p.name for p in records], behavior)
+        (dest / "carry.json").write_text(json.dumps(manifest, indent=1) + "\n")
+        say(f"bank {spec.name} seed {seed}: {len(records)} lineage(s)"
+            + (" and the behaviour policy" if behavior is not None else "") + f" carried in {from_root(dest)}")
+
+
+def restore_carry(carry: Path, name: str, seed: int, work: Path) -> bool:
+    """Put a carried bank's state (:func:`stage_carry`) into ``work`` where it is missing: its lineage records
+    into the bank's run dir, its behaviour policy where the CLI looks for it (before the dataset is built);
+    ``True`` when lineage records were carried (the bank CLI then keeps them with ``--allow-other-datasets``: a
+    dataset rebuilt on this machine may differ in its numbers, and the bank says so)."""
+    src = carry_path(carry, name, seed)
+    if not src.is_dir():
+        return False
+    bank_dir = work / "runs" / name / f"seed_{seed}" / "bank"
+    bank_dir.mkdir(parents=True, exist_ok=True)
+    records = sorted(src.glob("lineage_*.json"))
+    restored = 0
+    for path in records:
+        if not (bank_dir / path.name).exists():
+            shutil.copyfile(path, bank_dir / path.name)
+            restored += 1
+    behavior, target = src / "behavior_policy.zip", work / "runs" / name / "behavior_policy.zip"
+    if behavior.is_file() and not target.exists():
+        shutil.copyfile(behavior, target)
+    say(f"bank {name} seed {seed}: {restored} carried lineage record(s) restored from {from_root(src)}"
+        + (" and its behaviour policy" if behavior.is_file() else ""))
+    return bool(records)
+
+
 def stage_banks(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, work: Path, results: Path) -> None:
     for seed in args.bank_seeds:
         target = result_bank_path(results, args.tag, spec.name, seed)
         if not bank_path(work, spec.name, seed).is_file():
+            carried = restore_carry(Path(args.carry), spec.name, seed, work)
             timed_cli(["bank", from_root(config_file), "--run-dir", from_root(work / "runs"), "--seed", str(seed), "--no-progress",
-                       *parallel_args(args)], work / "logs" / f"{spec.name}_bank_seed{seed}.log",
-                      compute_file(work, spec.name, seed))
+                       *(["--allow-other-datasets"] if carried else []), *parallel_args(args)],
+                      work / "logs" / f"{spec.name}_bank_seed{seed}.log", compute_file(work, spec.name, seed))
         results.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(bank_path(work, spec.name, seed), target)
         update_facts(results, args.tag, spec.name, seed, work, spec.dataset_id)
@@ -442,6 +536,10 @@ def stage_live(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, w
         config = live_config(config_file, rule)
         for seed in args.bank_seeds:
             if not bank_path(work, spec.name, seed).is_file():
+                continue
+            if json.loads(bank_path(work, spec.name, seed).read_text())["metadata"].get("mixed_datasets"):
+                say(f"bank {spec.name} seed {seed} mixes lineages of two datasets (carried from another machine): "
+                    "no live run can equal its replay, so none is run")
                 continue
             source = work / "runs" / spec.name / f"seed_{seed}" / "candidates"
             target = live_root(work, rule) / spec.name / f"seed_{seed}" / "candidates"
@@ -1002,7 +1100,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-grid", action="store_true", help="one candidate per algorithm (its defaults)")
     p.add_argument("--bank-seeds", type=int, nargs="+", default=[0])
     p.add_argument("--stages", nargs="+", default=["banks", "live", "analysis"],
-                   choices=["banks", "live", "analysis"])
+                   choices=["banks", "live", "analysis", "carry"],
+                   help="carry: save what unfinished banks recorded so far into --carry, to commit (default: banks live "
+                   "analysis)")
+    p.add_argument("--carry", default=str(ROOT / "benchmarks" / "results" / "carry"),
+                   help="where carried bank states are kept and restored from (default: benchmarks/results/carry)")
     p.add_argument("--no-live", action="store_true", help="skip the live == replay check")
     p.add_argument("--live-rules", nargs="+", default=[STUDY_RULE], metavar="RULE",
                    help="rules whose live run is checked against their replay on each bank (default: active)")
@@ -1048,6 +1150,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             stage_banks(spec, config_file, args, work, results)
         if "live" in args.stages:
             stage_live(spec, config_file, args, work, results)
+        if "carry" in args.stages:
+            stage_carry(spec, args, work, results)
     summary: dict[str, Any] = {}
     if "analysis" in args.stages:
         summary = analyse(specs, args, work, results)

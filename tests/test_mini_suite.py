@@ -180,3 +180,63 @@ def test_an_unknown_live_rule_is_refused_before_anything_runs(capsys):
     with pytest.raises(SystemExit):
         driver.parse_args(["--live-rules", "active", "greedy"])
     assert "--live-rules: unknown rule(s) greedy; valid: active" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(600)
+def test_an_unfinished_bank_is_carried_to_another_work_dir(tmp_path, monkeypatch, capsys):
+    """--stages carry saves the lineages recorded so far (stamped with their dataset), a work dir on another machine
+    restores them and records only the rest; carried from another dataset, the bank says it mixes datasets and no
+    live run is made; once the bank is in the results, its carried state is removed."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.setenv("SB3_ACTIVE_CACHE", str(tmp_path / "cache"))
+    driver = _driver()
+    small = ["--datasets", "tiny=InvertedPendulum-v5:test/mini-suite/carry-v0:600", "--algos", "iql", "--pretrain-steps",
+             "20", "--n-iterations", "4", "--train-steps", "20", "--eval-steps", "30", "--net-arch", "8,8",
+             "--workers", "0"]
+    results, carry = tmp_path / "results", tmp_path / "carry"
+    first = [*small, "--work", str(tmp_path / "w1"), "--results", str(results), "--carry", str(carry)]
+    driver.main([*first, "--stages", "banks"])
+    full = json.loads((results / "mini_suite_bank_tiny_seed0.json").read_text())
+    # make it an unfinished bank: two of its four lineages recorded, nothing in the results yet
+    bank_dir = tmp_path / "w1" / "runs" / "tiny" / "seed_0" / "bank"
+    for name in ("bank.json", "lineage_002.json", "lineage_003.json"):
+        (bank_dir / name).unlink()
+    (results / "mini_suite_bank_tiny_seed0.json").unlink()
+    for rec in ("lineage_000.json", "lineage_001.json"):  # as recorded by a version whose records had no hash
+        data = json.loads((bank_dir / rec).read_text())
+        data.pop("dataset_sha256")
+        (bank_dir / rec).write_text(json.dumps(data))
+    driver.main([*first, "--stages", "carry"])
+    kept = carry / "tiny_seed0"
+    manifest = json.loads((kept / "carry.json").read_text())
+    sha = manifest["dataset_fingerprint"]["sha256"]
+    assert manifest["lineages"] == ["lineage_000.json", "lineage_001.json"] and manifest["packages"]["torch"]
+    assert json.loads((kept / "lineage_001.json").read_text())["dataset_sha256"] == sha
+
+    # another machine: a new work dir, the same dataset (so the bank is one dataset's); two lineages recorded there
+    capsys.readouterr()
+    second = [*small, "--work", str(tmp_path / "w2"), "--results", str(results), "--carry", str(carry)]
+    driver.main([*second, "--stages", "banks"])
+    out = capsys.readouterr().out
+    assert "2 carried lineage record(s) restored" in out and "--allow-other-datasets" in out
+    log = (tmp_path / "w2" / "logs" / "tiny_bank_seed0.log").read_text()
+    assert "Pretraining 2 of 4 candidates (2 not needed" in log and "Recording 2 of 4 lineages" in log
+    bank = json.loads((results / "mini_suite_bank_tiny_seed0.json").read_text())
+    assert bank["values"] == full["values"] and "mixed_datasets" not in bank["metadata"]
+    driver.main([*second, "--stages", "carry"])
+    assert not kept.exists()
+
+    # carried from another dataset: kept, said, and no live run
+    (results / "mini_suite_bank_tiny_seed0.json").unlink()
+    driver.main([*first, "--stages", "carry"])  # w1 still lacks lineages 2, 3 and its bank
+    for rec in kept.glob("lineage_*.json"):
+        data = json.loads(rec.read_text())
+        rec.write_text(json.dumps({**data, "dataset_sha256": "0" * 64}))
+    third = [*small, "--work", str(tmp_path / "w3"), "--results", str(results), "--carry", str(carry)]
+    capsys.readouterr()
+    driver.main([*third, "--stages", "banks", "live"])
+    bank = json.loads((results / "mini_suite_bank_tiny_seed0.json").read_text())
+    assert bank["metadata"]["mixed_datasets"] is True
+    assert bank["metadata"]["lineage_dataset_sha256"] == ["0" * 64] * 2 + [sha] * 2
+    assert "mixes lineages of two datasets" in capsys.readouterr().out
+    assert not (tmp_path / "w3" / "runs" / "tiny" / "seed_0" / "online").exists()
