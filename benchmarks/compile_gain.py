@@ -148,7 +148,11 @@ def markdown(out: dict[str, Any]) -> str:
         "",
         (f"Hopper-v5, 2x64 networks, d3rlpy-default batch sizes; ms per step = CPU time, median of {m['blocks']} "
          f"blocks of {m['steps']} steps on the same batches. Net saving per lineage: over "
-         f"{m['lineage_steps']:,} gradient steps (one mini-suite lineage), compile time included."),
+         f"{m['lineage_steps']:,} gradient steps (one mini-suite lineage), compile time included. All algorithms run "
+         "in one process, in the order of the table: a later one's compile time can be small because Dynamo and "
+         "Inductor reuse what the process compiled before (a lineage job is a fresh process and pays it in full). "
+         "Max parameter difference: after the check steps, eager against compiled from the same state; nonzero "
+         "means compiling changes the numbers."),
         "",
         ("| algorithm | eager ms | compiled | runs | ms | speed-up | compile s | break-even steps "
          "| net saving per lineage | max parameter difference |"),
