@@ -448,8 +448,9 @@ def _read_lines(path: Path) -> list[str]:
 
 def stage_carry(spec: DatasetSpec, args: argparse.Namespace, work: Path, results: Path) -> None:
     """Save what each bank of ``spec`` has recorded so far into ``--carry`` (its finished lineage records, each
-    stamped with its dataset's SHA-256; a behaviour policy trained here; a manifest), to commit while a bank runs
-    longer than a session; a bank already in ``results`` has its carried state removed."""
+    stamped with its dataset's SHA-256, with their candidates' pretraining records; a behaviour policy trained
+    here; a manifest), to commit while a bank runs longer than a session; a bank already in ``results`` has its
+    carried state removed."""
     carry = Path(args.carry)
     for seed in args.bank_seeds:
         dest = carry_path(carry, spec.name, seed)
@@ -473,6 +474,12 @@ def stage_carry(spec: DatasetSpec, args: argparse.Namespace, work: Path, results
             (dest / path.name).write_text(json.dumps(rec, indent=1) + "\n")
         if behavior is not None:
             shutil.copyfile(behavior, dest / "behavior_policy.zip")
+        # the pretraining records of the carried lineages' candidates (their job times: the compute accounting)
+        carried = {json.loads(p.read_text()).get("name") for p in records}
+        for info in sorted((bank_dir.parent / "candidates").glob("*/candidate.json")):
+            if info.parent.name in carried:
+                (dest / "candidates" / info.parent.name).mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(info, dest / "candidates" / info.parent.name / "candidate.json")
         manifest = carry_manifest(work, spec.name, seed, [p.name for p in records], behavior)
         (dest / "carry.json").write_text(json.dumps(manifest, indent=1) + "\n")
         say(f"bank {spec.name} seed {seed}: {len(records)} lineage(s)"
@@ -495,6 +502,11 @@ def restore_carry(carry: Path, name: str, seed: int, work: Path) -> bool:
         if not (bank_dir / path.name).exists():
             shutil.copyfile(path, bank_dir / path.name)
             restored += 1
+    for info in sorted(src.glob("candidates/*/candidate.json")):  # job times only: no model comes with them
+        target = bank_dir.parent / "candidates" / info.parent.name / "candidate.json"
+        if not target.exists():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(info, target)
     behavior, target = src / "behavior_policy.zip", work / "runs" / name / "behavior_policy.zip"
     if behavior.is_file() and not target.exists():
         shutil.copyfile(behavior, target)
@@ -508,8 +520,10 @@ def stage_banks(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, 
         target = result_bank_path(results, args.tag, spec.name, seed)
         if not bank_path(work, spec.name, seed).is_file():
             carried = restore_carry(Path(args.carry), spec.name, seed, work)
+            # --pipeline: a job pretrains its candidate, then records its lineage, so that a bank cut by the end of
+            # a session keeps whole lineages (to carry) and loses only the jobs in flight
             timed_cli(["bank", from_root(config_file), "--run-dir", from_root(work / "runs"), "--seed", str(seed), "--no-progress",
-                       *(["--allow-other-datasets"] if carried else []), *parallel_args(args)],
+                       "--pipeline", *(["--allow-other-datasets"] if carried else []), *parallel_args(args)],
                       work / "logs" / f"{spec.name}_bank_seed{seed}.log", compute_file(work, spec.name, seed))
         results.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(bank_path(work, spec.name, seed), target)

@@ -102,3 +102,29 @@ def test_bank_trains_its_behaviour_policy_into_the_run_dir(tmp_path: Path, monke
     assert main(bank_args(config, "r")) == 0
     assert (tmp_path / "r" / "tiny" / "behavior_policy.zip").is_file()
     assert not (tmp_path / "runs").exists()
+
+
+def test_pipelined_bank_equals_the_two_stage_bank_and_resumes_per_lineage(recorded, capsys):
+    """--pipeline: each job pretrains its candidate, then records its lineage; the same numbers as pretraining every
+    candidate first, and a run stopped midway redoes only the lineages it had not finished."""
+    config, bank_a = recorded
+    first = CurveBank.load(bank_a / "bank.json")
+    capsys.readouterr()
+    assert main(bank_args(config, "p", "--pipeline")) == 0
+    err = capsys.readouterr().err
+    assert "Pretraining" not in err and "Recording 2 of 2 lineages" in err and "pretrains its candidate first" in err
+    seed_dir = config.parent / "p" / "tiny" / "seed_0"
+    piped = CurveBank.load(seed_dir / "bank" / "bank.json")
+    np.testing.assert_array_equal(piped.values, first.values)
+    for name in ("td3bc", "iql"):  # committed as the pretraining stage commits them
+        info = json.loads((seed_dir / "candidates" / name / "candidate.json").read_text())
+        assert info["summary"]["model_path"] == f"candidates/{name}/model.zip" and info["spec"]["name"] == name
+    # stopped after lineage 0: lineage 1's record and pretraining gone; the resume redoes that one job only
+    (seed_dir / "bank" / "lineage_001.json").unlink()
+    (seed_dir / "bank" / "bank.json").unlink()
+    shutil.rmtree(seed_dir / "candidates" / "iql")
+    stamp = (seed_dir / "candidates" / "td3bc" / "model.zip").stat().st_mtime_ns
+    assert main(bank_args(config, "p", "--pipeline")) == 0
+    assert "Recording 1 of 2 lineages" in capsys.readouterr().err
+    assert (seed_dir / "candidates" / "td3bc" / "model.zip").stat().st_mtime_ns == stamp
+    np.testing.assert_array_equal(CurveBank.load(seed_dir / "bank" / "bank.json").values, first.values)

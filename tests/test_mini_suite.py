@@ -211,6 +211,7 @@ def test_an_unfinished_bank_is_carried_to_another_work_dir(tmp_path, monkeypatch
     manifest = json.loads((kept / "carry.json").read_text())
     sha = manifest["dataset_fingerprint"]["sha256"]
     assert manifest["lineages"] == ["lineage_000.json", "lineage_001.json"] and manifest["packages"]["torch"]
+    assert len(list(kept.glob("candidates/*/candidate.json"))) == 2
     assert json.loads((kept / "lineage_001.json").read_text())["dataset_sha256"] == sha
 
     # another machine: a new work dir, the same dataset (so the bank is one dataset's); two lineages recorded there
@@ -220,7 +221,9 @@ def test_an_unfinished_bank_is_carried_to_another_work_dir(tmp_path, monkeypatch
     out = capsys.readouterr().out
     assert "2 carried lineage record(s) restored" in out and "--allow-other-datasets" in out
     log = (tmp_path / "w2" / "logs" / "tiny_bank_seed0.log").read_text()
-    assert "Pretraining 2 of 4 candidates (2 not needed" in log and "Recording 2 of 4 lineages" in log
+    assert "Recording 2 of 4 lineages" in log and "pretrains its candidate first" in log
+    assert len(list((tmp_path / "w2" / "runs" / "tiny" / "seed_0" / "candidates").glob("*/model.zip"))) == 2
+    assert driver.job_seconds(tmp_path / "w2", "tiny", 0)["pretraining_jobs"] == 4  # the carried ones' included
     bank = json.loads((results / "mini_suite_bank_tiny_seed0.json").read_text())
     assert bank["values"] == full["values"] and "mixed_datasets" not in bank["metadata"]
     driver.main([*second, "--stages", "carry"])

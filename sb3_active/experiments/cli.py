@@ -197,6 +197,13 @@ def build_parser() -> argparse.ArgumentParser:
         "machine's run dir, whose collection gave other numbers); the bank says so in its metadata "
         "(mixed_datasets). Without it such records are recorded again",
     )
+    p.add_argument(
+        "--pipeline",
+        action="store_true",
+        help="one job per candidate pretrains it (where needed) and then records its lineage, instead of "
+        "pretraining every candidate first: a bank stopped midway keeps whole lineages and loses only the jobs "
+        "in flight (same results)",
+    )
     p.set_defaults(func=_bank)
 
     p = sub.add_parser(
@@ -326,10 +333,11 @@ def _bank(args: argparse.Namespace) -> int:
         n = args.n_iterations or online_plan(config, data).n_iterations
         done = recorded_lineages(config, seed, paths, n, args.true_eval_episodes, dataset_fingerprint(data)["sha256"],
                                  args.allow_other_datasets)
-        pretrain_candidates(
-            config, seed, paths, progress_bar=not args.no_progress, data=data,
-            skip=[config.candidates[i].name for i in done], **_parallel_kwargs(args)
-        )
+        if not args.pipeline:  # with --pipeline, each lineage's job pretrains its candidate itself
+            pretrain_candidates(
+                config, seed, paths, progress_bar=not args.no_progress, data=data,
+                skip=[config.candidates[i].name for i in done], **_parallel_kwargs(args)
+            )
         bank = record_bank(
             config,
             seed,
@@ -339,6 +347,7 @@ def _bank(args: argparse.Namespace) -> int:
             true_eval_episodes=args.true_eval_episodes,
             progress_bar=not args.no_progress,
             allow_other_datasets=args.allow_other_datasets,
+            pipeline=args.pipeline,
             **_parallel_kwargs(args),
         )
         lock.release()

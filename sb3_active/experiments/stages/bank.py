@@ -16,6 +16,12 @@ from sb3_active.experiments.parallel import Job
 from sb3_active.experiments.stages.dataset import dataset_ref, load_job_data
 from sb3_active.experiments.stages.jobs import run_stage_jobs
 from sb3_active.experiments.stages.online import check_pretrained, online_plan
+from sb3_active.experiments.stages.pretrain import (
+    commit_pretrained,
+    pretrain_candidate,
+    pretrain_job_kwargs,
+    pretrained_summary,
+)
 from sb3_active.experiments.stages.progress import progress_callback, say
 
 __all__ = ["record_bank", "record_lineage_job", "recorded_lineage", "recorded_lineages"]
@@ -33,10 +39,14 @@ def record_lineage_job(
     true_eval_episodes: int | None = None,
     progress: Callable[[int], None] | None = None,
     dataset_sha256: str | None = None,
+    pretrain: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Job: fine-tune one pretrained candidate alone for ``n_iterations`` and record its values.
 
-    :return: ``{"name", "index", "values": [v_0..v_N], ...}`` also written to ``out_path``
+    :param pretrain: :func:`~sb3_active.experiments.stages.pretrain.pretrain_candidate`'s arguments: pretrain
+        the candidate first, in this job (``record_bank(pipeline=True)``)
+    :return: ``{"name", "index", "values": [v_0..v_N], ...}`` also written to ``out_path``; with ``pretrain``,
+        also ``"pretrain_summary"`` (not written: the driver commits it as the pretraining stage does)
     """
     from sb3_active.callbacks.user import copy_for_lineage
     from sb3_active.offline import set_offline_data
@@ -44,6 +54,7 @@ def record_lineage_job(
     from sb3_active.online.lineage import safe_dirname
     from sb3_active.online.recording import record_lineage
 
+    pretrain_summary = None if pretrain is None else pretrain_candidate(**pretrain, progress=progress)
     candidate = CandidateSpec.from_dict(spec)
     data = load_job_data(config["dataset"]["id"], config.get("env_wrappers"))
     cls = algorithm_registry()[candidate.algo]
@@ -85,7 +96,7 @@ def record_lineage_job(
         "dataset_sha256": dataset_sha256,
     }
     write_json(Path(out_path), record)
-    return record
+    return record if pretrain_summary is None else {**record, "pretrain_summary": pretrain_summary}
 
 
 def recorded_lineage(
@@ -155,6 +166,7 @@ def record_bank(
     true_eval_episodes: int | None = None,
     progress_bar: bool = True,
     allow_other_datasets: bool = False,
+    pipeline: bool = False,
 ) -> Path:
     """Record a curve bank: every candidate fine-tuned alone for N iterations (resumable, parallel).
 
@@ -168,6 +180,10 @@ def record_bank(
         carried in from a run dir of another machine, where the same collection gave other numbers); the
         bank then says so (``metadata["mixed_datasets"]``, and each lineage's dataset hash). Without it such a
         record is recorded again.
+    :param pipeline: a lineage's job also pretrains its candidate first when the run dir lacks it (the same
+        pretraining as ``pretrain_candidates``, committed as it does), so that a run stopped midway keeps whole
+        lineages, each with its pretraining, and loses only the jobs in flight; without it every candidate whose
+        lineage is not recorded must be pretrained already
 
     :return: path of ``bank.json``
     """
@@ -179,7 +195,9 @@ def record_bank(
     n = plan.n_iterations if n_iterations is None else int(n_iterations)
     dataset_sha = dataset_fingerprint(data)["sha256"]
     done = recorded_lineages(config, seed, paths, n, true_eval_episodes, dataset_sha, allow_other_datasets)
-    check_pretrained(config, paths, [c.name for i, c in enumerate(config.candidates) if i not in done])
+    if not pipeline:
+        check_pretrained(config, paths, [c.name for i, c in enumerate(config.candidates) if i not in done])
+    fine_tune_horizon = plan.n_iterations * config.train_steps  # as pretrain_candidates plans it
 
     def out_path(i: int) -> Path:
         return paths.bank / f"lineage_{i:03d}.json"
@@ -189,8 +207,11 @@ def record_bank(
 
     def make_job(i: int) -> tuple[Job, int]:
         candidate = config.candidates[i]
+        pretrain = None
+        if pipeline and pretrained_summary(config, paths, i) is None:
+            pretrain = pretrain_job_kwargs(config, seed, paths, i, fine_tune_horizon)
         job = Job(
-            name=f"record {candidate.name}",
+            name=f"{'pretrain + ' if pretrain else ''}record {candidate.name}",
             function=record_lineage_job,
             kwargs={
                 "spec": candidate.to_dict(),
@@ -203,12 +224,17 @@ def record_bank(
                 "tensorboard_log": str((paths.tensorboard / "bank").resolve()),
                 "true_eval_episodes": true_eval_episodes,
                 "dataset_sha256": dataset_sha,
+                "pretrain": pretrain,
             },
         )
-        return job, n * config.train_steps
+        return job, n * config.train_steps + (candidate.pretrain_steps if pretrain else 0)
 
     def commit(i: int, rec: dict[str, Any]) -> tuple[dict[str, Any], str]:
-        return rec, rec["name"]  # the job wrote its record (out_path) itself, atomically
+        # the job wrote its record (out_path) itself, atomically; a pretraining it did is committed here
+        if "pretrain_summary" in rec:
+            rec = dict(rec)
+            commit_pretrained(config, paths, i, rec.pop("pretrain_summary"))
+        return rec, rec["name"]
 
     records = run_stage_jobs(
         len(config.candidates),
@@ -217,6 +243,7 @@ def record_bank(
         commit=commit,
         announce=lambda n_jobs: say(
             f"Recording {n_jobs} of {len(config.candidates)} lineages for {n} iterations on backend '{backend}'"
+            + (" (each job pretrains its candidate first where it is not pretrained)" if pipeline and n_jobs else "")
         ),
         desc=lambda n_jobs: f"curve bank, {n_jobs} lineages",
         progress_bar=progress_bar,

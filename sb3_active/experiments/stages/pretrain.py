@@ -17,7 +17,13 @@ from sb3_active.experiments.stages.jobs import run_stage_jobs
 from sb3_active.experiments.stages.online import online_plan
 from sb3_active.experiments.stages.progress import progress_callback, say
 
-__all__ = ["pretrain_candidate", "pretrain_candidates"]
+__all__ = [
+    "commit_pretrained",
+    "pretrain_candidate",
+    "pretrain_candidates",
+    "pretrain_job_kwargs",
+    "pretrained_summary",
+]
 
 #: the stage's result for a candidate of ``skip`` that is not pretrained (left out of the returned summaries)
 NOT_NEEDED: dict[str, Any] = {"not_needed": True}
@@ -105,6 +111,52 @@ def _pretrained(paths: RunPaths, name: str) -> bool:
     return True
 
 
+def pretrained_summary(config: ExperimentConfig, paths: RunPaths, index: int) -> dict[str, Any] | None:
+    """Candidate ``index``'s pretraining summary (``"skipped": True``) when ``paths`` holds it pretrained, else
+    ``None``.
+
+    :raises ExperimentError: it was pretrained with another spec than the config's
+    """
+    candidate = config.candidates[index]
+    if not _pretrained(paths, candidate.name):
+        return None
+    info = read_candidate(paths, candidate.name)
+    if pretrain_view(info.get("spec")) != pretrain_view(candidate.to_dict()):
+        raise ExperimentError(
+            f"{paths.candidate_file(candidate.name)} was pretrained with another spec than candidate "
+            f"'{candidate.name}' of {config.path}. Fix: use another --run-dir or delete "
+            f"{paths.candidate_dir(candidate.name)}."
+        )
+    return {**info["summary"], "skipped": True}
+
+
+def pretrain_job_kwargs(
+    config: ExperimentConfig, seed: int, paths: RunPaths, index: int, fine_tune_horizon: int
+) -> dict[str, Any]:
+    """The keyword arguments of :func:`pretrain_candidate` for candidate ``index`` of experiment seed ``seed``."""
+    candidate = config.candidates[index]
+    return {
+        "spec": candidate.to_dict(),
+        "dataset_id": dataset_ref(config),
+        "seed": config.candidate_seed(seed, index),
+        "model_path": str(paths.model_path(candidate.name).resolve()),
+        "tensorboard_log": str((paths.tensorboard / "pretrain" / candidate.name).resolve()),
+        "device": config.device,
+        "fine_tune_horizon": fine_tune_horizon,
+        "env_wrappers": [dict(w) for w in config.env_wrappers],
+    }
+
+
+def commit_pretrained(config: ExperimentConfig, paths: RunPaths, index: int, summary: dict[str, Any]) -> dict[str, Any]:
+    """Write candidate ``index``'s ``candidate.json`` once its job returned (the model is in place): what makes it
+    pretrained (:func:`_pretrained`); the summary returned, ``"skipped": False``."""
+    candidate = config.candidates[index]
+    # relative to the seed folder, as every path a run dir stores (a moved run dir stays whole)
+    summary = {**summary, "model_path": paths.model_path(candidate.name).relative_to(paths.root).as_posix()}
+    write_json(paths.candidate_file(candidate.name), {"spec": candidate.to_dict(), "summary": summary})
+    return {**summary, "skipped": False}
+
+
 def pretrain_candidates(
     config: ExperimentConfig,
     seed: int,
@@ -127,17 +179,10 @@ def pretrain_candidates(
     fine_tune_horizon: int | None = None  # N · train_steps, planned once for the jobs that need it
 
     def finished(i: int) -> dict[str, Any] | None:
-        candidate = config.candidates[i]
-        info_path = paths.candidate_file(candidate.name)
-        if not _pretrained(paths, candidate.name):
-            return NOT_NEEDED if candidate.name in skip else None
-        info = read_candidate(paths, candidate.name)
-        if pretrain_view(info.get("spec")) != pretrain_view(candidate.to_dict()):
-            raise ExperimentError(
-                f"{info_path} was pretrained with another spec than candidate '{candidate.name}' of "
-                f"{config.path}. Fix: use another --run-dir or delete {paths.candidate_dir(candidate.name)}."
-            )
-        return {**info["summary"], "skipped": True}
+        summary = pretrained_summary(config, paths, i)
+        if summary is None and config.candidates[i].name in skip:
+            return NOT_NEEDED
+        return summary
 
     def make_job(i: int) -> tuple[Job, int]:
         nonlocal data, fine_tune_horizon
@@ -149,25 +194,12 @@ def pretrain_candidates(
         job = Job(
             name=f"pretrain {candidate.name}",
             function=pretrain_candidate,
-            kwargs={
-                "spec": candidate.to_dict(),
-                "dataset_id": dataset_ref(config),
-                "seed": config.candidate_seed(seed, i),
-                "model_path": str(paths.model_path(candidate.name).resolve()),
-                "tensorboard_log": str((paths.tensorboard / "pretrain" / candidate.name).resolve()),
-                "device": config.device,
-                "fine_tune_horizon": fine_tune_horizon,
-                "env_wrappers": [dict(w) for w in config.env_wrappers],
-            },
+            kwargs=pretrain_job_kwargs(config, seed, paths, i, fine_tune_horizon),
         )
         return job, candidate.pretrain_steps
 
     def commit(i: int, summary: dict[str, Any]) -> tuple[dict[str, Any], str]:
-        candidate = config.candidates[i]
-        # relative to the seed folder, as every path a run dir stores (a moved run dir stays whole)
-        summary = {**summary, "model_path": paths.model_path(candidate.name).relative_to(paths.root).as_posix()}
-        write_json(paths.candidate_file(candidate.name), {"spec": candidate.to_dict(), "summary": summary})
-        return {**summary, "skipped": False}, candidate.name
+        return commit_pretrained(config, paths, i, summary), config.candidates[i].name
 
     def announce(n_jobs: int) -> None:
         unneeded = sum(1 for c in config.candidates if c.name in skip and not _pretrained(paths, c.name))
