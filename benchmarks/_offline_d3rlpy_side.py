@@ -49,8 +49,17 @@ def main(dataset_path: str) -> None:
     configs = _configs()
 
     def build(algo: str, options: dict[str, Any]) -> Any:
+        import dataclasses
+
         torch.manual_seed(0)
         np.random.seed(0)
+        options = dict(options)
+        hidden = options.pop("hidden_units", None)
+        if hidden is not None:  # every network of the algorithm (actor, critic, IQL's value) at these widths
+            factory = d3rlpy.models.encoders.VectorEncoderFactory(hidden_units=list(hidden))
+            for f in dataclasses.fields(configs[algo]):
+                if f.name.endswith("encoder_factory"):
+                    options[f.name] = factory
         config = configs[algo](**options)
         model = config.create(device="cpu:0")
         model.build_with_dataset(dataset)

@@ -108,9 +108,9 @@ def ensure_d3rlpy_venv(venv: Path = D3RLPY_VENV) -> Path:
 
 
 # ----------------------------------------------------------------------------- FLOP model
-def mlp_flops(d_in: int, d_out: int, hidden: tuple[int, ...] = HIDDEN) -> int:
-    """Multiply-add FLOPs (2 per MAC) of one forward pass of an MLP, per sample."""
-    dims = (d_in, *hidden, d_out)
+def mlp_flops(d_in: int, d_out: int, hidden: tuple[int, ...] | None = None) -> int:
+    """Multiply-add FLOPs (2 per MAC) of one forward pass of an MLP, per sample (``hidden``: ``HIDDEN``)."""
+    dims = (d_in, *(HIDDEN if hidden is None else hidden), d_out)
     return sum(2 * a * b for a, b in itertools.pairwise(dims))
 
 
@@ -362,15 +362,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         }
         order = list(sides) if i % 2 == 0 else list(reversed(sides))
         for name in order:
-            options = (
-                {"policy_kwargs": json.loads(args.ours_policy_kwargs)} if args.ours_policy_kwargs else {}
-            )
+            ours = {"net_arch": list(HIDDEN), **(json.loads(args.ours_policy_kwargs) if args.ours_policy_kwargs else {})}
+            options = {"policy_kwargs": ours} if name == "ours" else {"hidden_units": list(HIDDEN)}
             reply = sides[name].ask(
                 cmd="prepare",
                 algo=algo,
                 warmup_steps=args.warmup,
                 calibrate_seconds=min(1.0, args.seconds),
-                options=options if name == "ours" else {},
+                options=options,
             )
             side: dict[str, Any] = {"prepare": reply, "measurements": []}
             if reply.get("ok"):
@@ -545,7 +544,7 @@ def to_markdown(result: dict[str, Any]) -> str:
     lines += [
         "",
         "Measured matmul throughput (median over repeats; the forward and both backward matmuls of a "
-        "14→256→256→1 critic): " + ", ".join(f"batch {b}: {v:.0f} GFLOP/s" for b, v in g.items()) + ".",
+        f"14→{'→'.join(map(str, s['hidden']))}→1 critic): " + ", ".join(f"batch {b}: {v:.0f} GFLOP/s" for b, v in g.items()) + ".",
         "",
         "Same in bfloat16: "
         + (
@@ -625,12 +624,16 @@ def main(argv: list[str] | None = None) -> None:
         default="",
         help='JSON policy_kwargs for our models, e.g. \'{"critic_precision": "bfloat16"}\' (default: none)',
     )
+    parser.add_argument("--hidden", default="256,256",
+                        help="hidden layer sizes of every network on both sides (default 256,256: both libraries' default)")
     parser.add_argument("--suffix", default="", help="result file name suffix, e.g. _1thread")
     parser.add_argument("--notes", default="", help="free text appended to the markdown (Notes section)")
     parser.add_argument(
         "--render", default="", help="only re-summarise an existing result JSON and rewrite its .md"
     )
     args = parser.parse_args(argv)
+    global HIDDEN
+    HIDDEN = tuple(int(x) for x in args.hidden.split(","))
     if args.render:
         path = Path(args.render)
         result = json.loads(path.read_text())
