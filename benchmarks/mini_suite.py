@@ -1039,7 +1039,12 @@ def markdown(summary: dict[str, Any], command: str, meta: dict[str, Any]) -> str
                 + (f"; the last `sb3-active bank` call took {b['compute']['wall_seconds'] / 60:.1f} min wall, "
                    f"{b['compute']['cpu_seconds'] / 3600:.2f} CPU-hours" if b.get("compute") else "")
                 + ("; packages " + ", ".join(f"{k} {v}" for k, v in b["packages"].items() if v)
-                   if b.get("packages") else "") + "."
+                   if b.get("packages") else "")
+                + (f"; **its lineages come from {len(set(shas))} datasets** (carried across machines; dataset "
+                   "SHA-256 prefix: lineages) "
+                   + ", ".join(f"{sha[:12]}: {', '.join(str(i) for i, x in enumerate(shas) if x == sha)}"
+                               for sha in dict.fromkeys(shas))
+                   if (shas := (b.get("metadata") or {}).get("lineage_dataset_sha256")) else "") + "."
             )
     out += ["", summary.get("protocol_note", ""), ""]
     out += table_md(summary["full"], f"## Table 1 analogue: {summary['subset_size']}-candidate subsets "

@@ -242,4 +242,8 @@ def test_an_unfinished_bank_is_carried_to_another_work_dir(tmp_path, monkeypatch
     assert bank["metadata"]["mixed_datasets"] is True
     assert bank["metadata"]["lineage_dataset_sha256"] == ["0" * 64] * 2 + [sha] * 2
     assert "mixes lineages of two datasets" in capsys.readouterr().out
+    summary = driver.main([*third, "--stages", "analysis", "--subsets", "2", "--subset-size", "2", "--replay-seeds", "1"])
+    assert summary["datasets"]["tiny"]["banks"][0]["metadata"]["mixed_datasets"] is True
+    assert ("its lineages come from 2 datasets** (carried across machines; dataset SHA-256 prefix: lineages) "
+            f"000000000000: 0, 1, {sha[:12]}: 2, 3.") in (results / "mini_suite.md").read_text()
     assert not (tmp_path / "w3" / "runs" / "tiny" / "seed_0" / "online").exists()
