@@ -75,7 +75,7 @@ def test_a_lineage_of_another_dataset_is_recorded_again_unless_allowed(recorded,
     capsys.readouterr()
     assert main(bank_args(config, "c")) == 0
     err = capsys.readouterr().err
-    assert "was recorded on another dataset (SHA-256 000000000000" in err and "Recording 2 of 2 lineages" in err
+    assert err.count("was recorded on another dataset (SHA-256 000000000000") == 1 and "Recording 2 of 2 lineages" in err
     assert json.loads((target / "lineage_000.json").read_text())["dataset_sha256"] == first.metadata["dataset_sha256"]
 
     shutil.rmtree(config.parent / "d", ignore_errors=True)

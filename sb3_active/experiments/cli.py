@@ -330,10 +330,10 @@ def _bank(args: argparse.Namespace) -> int:
         paths = run_paths(config, seed, args.run_dir)
         lock = locks[seed]
         prepare_run_dir(config, paths, seed, data)
-        n = args.n_iterations or online_plan(config, data).n_iterations
-        done = recorded_lineages(config, seed, paths, n, args.true_eval_episodes, dataset_fingerprint(data)["sha256"],
-                                 args.allow_other_datasets)
         if not args.pipeline:  # with --pipeline, each lineage's job pretrains its candidate itself
+            n = args.n_iterations or online_plan(config, data).n_iterations
+            done = recorded_lineages(config, seed, paths, n, args.true_eval_episodes,
+                                     dataset_fingerprint(data)["sha256"], args.allow_other_datasets, report=False)
             pretrain_candidates(
                 config, seed, paths, progress_bar=not args.no_progress, data=data,
                 skip=[config.candidates[i].name for i in done], **_parallel_kwargs(args)

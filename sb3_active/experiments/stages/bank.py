@@ -108,9 +108,13 @@ def recorded_lineage(
     true_eval_episodes: int | None,
     dataset_sha256: str,
     allow_other_datasets: bool = False,
+    report: bool = True,
 ) -> dict[str, Any] | None:
     """The finished record of lineage ``index`` in ``paths``, ``None`` when it must be recorded (again): none,
-    unreadable, of another candidate / N / seed / evaluation, or made on another dataset (unless allowed)."""
+    unreadable, of another candidate / N / seed / evaluation, or made on another dataset (unless allowed).
+
+    :param report: say why a record that exists is recorded again
+    """
     from sb3_active.errors import RunDirError
     from sb3_active.storage import read_json_file
 
@@ -122,15 +126,17 @@ def recorded_lineage(
         if not isinstance(rec["values"], list) or not all(isinstance(v, int | float) for v in rec["values"]):
             raise RunDirError(f"'{out}' holds non-numeric values")
     except RunDirError as exc:
-        say(f"{exc} It is recorded again.")
+        if report:
+            say(f"{exc} It is recorded again.")
         return None
     same = (rec.get("name"), rec.get("n_iterations"), rec.get("seed"), rec.get("true_eval_episodes"))
     if same != (candidate.name, n_iterations, seed, true_eval_episodes):
         return None
     other = rec.get("dataset_sha256") not in (None, dataset_sha256)
     if other and not allow_other_datasets:
-        say(f"{out} was recorded on another dataset (SHA-256 {str(rec['dataset_sha256'])[:12]}, this run dir's "
-            f"{dataset_sha256[:12]}): it is recorded again (allow_other_datasets keeps it).")
+        if report:
+            say(f"{out} was recorded on another dataset (SHA-256 {str(rec['dataset_sha256'])[:12]}, this run dir's "
+                f"{dataset_sha256[:12]}): it is recorded again (allow_other_datasets keeps it).")
         return None
     return rec
 
@@ -143,12 +149,13 @@ def recorded_lineages(
     true_eval_episodes: int | None,
     dataset_sha256: str,
     allow_other_datasets: bool = False,
+    report: bool = True,
 ) -> dict[int, dict[str, Any]]:
     """``{index: record}`` of the lineages of ``paths`` that need no recording (:func:`recorded_lineage`)."""
     out = {}
     for i in range(len(config.candidates)):
         rec = recorded_lineage(config, i, seed, paths, n_iterations, true_eval_episodes, dataset_sha256,
-                               allow_other_datasets)
+                               allow_other_datasets, report)
         if rec is not None:
             out[i] = rec
     return out
@@ -203,7 +210,7 @@ def record_bank(
         return paths.bank / f"lineage_{i:03d}.json"
 
     def finished(i: int) -> dict[str, Any] | None:
-        return recorded_lineage(config, i, seed, paths, n, true_eval_episodes, dataset_sha, allow_other_datasets)
+        return done.get(i)
 
     def make_job(i: int) -> tuple[Job, int]:
         candidate = config.candidates[i]
