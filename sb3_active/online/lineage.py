@@ -36,6 +36,7 @@ import json
 import re
 import warnings
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -218,6 +219,16 @@ def safe_dirname(index: int, name: str) -> str:
     return safe if safe == name and not name.startswith(".") else f"{index:02d}_{safe.lstrip('.')}"
 
 
+@dataclass
+class IterationStart:
+    """What :meth:`Lineage.begin_iteration` hands to :meth:`Lineage.end_iteration`."""
+
+    num_timesteps: int
+    rows_before: tuple[int, bool] | None
+    #: the callbacks of the iteration's ``learn``: budget, life-progress schedule, the caller's
+    callbacks: list[BaseCallback]
+
+
 class Lineage:
     """One candidate's lineage: its model, env copies, replay buffer and RNG streams.
 
@@ -299,7 +310,32 @@ class Lineage:
         :return: transitions taken (``train_steps``, or fewer when a callback stopped training)
         """
         model = self.model
-        start = model.num_timesteps
+        with isolated_rng():
+            iteration = self.begin_iteration(train_steps, ledger, callbacks)
+            model.learn(
+                train_steps,
+                callback=iteration.callbacks,
+                log_interval=self.log_interval,
+                reset_num_timesteps=False,
+                # a model's own tensorboard_log: one TB run per lineage (<tensorboard_log>/<dirname>_0), not
+                # every lineage of one class in one run named after the class's default (SB3's "SAC_0")
+                tb_log_name=self.dirname,
+                progress_bar=False,
+            )
+            self.rng_state = capture_rng(model.action_space)
+        return self.end_iteration(iteration, train_steps)
+
+    def begin_iteration(
+        self, train_steps: int, ledger: BudgetLedger, callbacks: Sequence[BaseCallback] = ()
+    ) -> IterationStart:
+        """What an iteration does before SB3's ``learn``: its callbacks, its RNG streams put in place (the
+        process-global ones: call it inside :func:`isolated_rng`), the seeded reset of its training env.
+
+        :meth:`fine_tune` is ``begin_iteration``, ``model.learn(train_steps, callback=start.callbacks, ...)``,
+        the streams captured into :attr:`rng_state`, then :meth:`end_iteration` (the stacked engine,
+        ``sb3_active.online.lockstep``, runs the middle part for several lineages at once).
+        """
+        model = self.model
         buffer = model.replay_buffer
         rows_before = (int(buffer.pos), bool(buffer.full)) if supports_row_snapshots(buffer) else None
         budget_callback = BudgetCallback(ledger, self.index, slice_steps=train_steps)
@@ -310,36 +346,30 @@ class Lineage:
             )
             if hasattr(model, "fine_tune_horizon"):  # e.g. ReBRAC's BC decay over the planned fine-tuning
                 model.fine_tune_horizon = self.fine_tune_horizon
-        with isolated_rng():
-            if self.rng_state is None:
-                seed_global_rng(derive_seed(self.seed, self.index, KEY_STREAMS, 0))
-                model.action_space.seed(derive_seed(self.seed, self.index, KEY_STREAMS, 1))
-            else:
-                apply_rng(self.rng_state, model.action_space)
-            self.train_env.seed(derive_seed(self.seed, self.index, KEY_TRAIN_RESET, self.iteration))
-            model._last_obs = None  # a fresh, seeded episode: same start in memory and after a reload
-            start_iteration(callbacks)  # StopTrainingOnMaxEpisodes counts per iteration (callbacks.user)
-            if self.boundary is not None:
-                self.boundary.steps_left = train_steps
-            model.learn(
-                train_steps,
-                callback=[budget_callback, *extra, *callbacks],
-                log_interval=self.log_interval,
-                reset_num_timesteps=False,
-                # a model's own tensorboard_log: one TB run per lineage (<tensorboard_log>/<dirname>_0), not
-                # every lineage of one class in one run named after the class's default (SB3's "SAC_0")
-                tb_log_name=self.dirname,
-                progress_bar=False,
-            )
-            self.rng_state = capture_rng(model.action_space)
-            if self.boundary is not None:
-                self.boundary.steps_left = None
+        if self.rng_state is None:
+            seed_global_rng(derive_seed(self.seed, self.index, KEY_STREAMS, 0))
+            model.action_space.seed(derive_seed(self.seed, self.index, KEY_STREAMS, 1))
+        else:
+            apply_rng(self.rng_state, model.action_space)
+        self.train_env.seed(derive_seed(self.seed, self.index, KEY_TRAIN_RESET, self.iteration))
+        model._last_obs = None  # a fresh, seeded episode: same start in memory and after a reload
+        start_iteration(callbacks)  # StopTrainingOnMaxEpisodes counts per iteration (callbacks.user)
+        if self.boundary is not None:
+            self.boundary.steps_left = train_steps
+        return IterationStart(int(model.num_timesteps), rows_before, [budget_callback, *extra, *callbacks])
+
+    def end_iteration(self, start: IterationStart, train_steps: int) -> int:
+        """What an iteration does after SB3's ``learn`` (and after :attr:`rng_state` was captured): the log
+        dump, the count of transitions taken and of rows written; returns the transitions taken."""
+        model = self.model
+        if self.boundary is not None:
+            self.boundary.steps_left = None
         # SB3 dumps its logs only at the end of every log_interval-th episode, which an iteration shorter than
         # that never reaches: dump what this iteration recorded (train/*), one point per iteration at least
         logger = getattr(model, "_logger", None)
         if logger is not None and logger.name_to_value:
             logger.dump(step=model.num_timesteps)
-        taken = model.num_timesteps - start
+        taken = model.num_timesteps - start.num_timesteps
         if not 0 < taken <= train_steps:
             raise RuntimeError(
                 f"lineage '{self.name}' took {taken} transitions in an iteration of {train_steps}; "
@@ -348,7 +378,7 @@ class Lineage:
         self.stopped_early = taken < train_steps
         self.iteration += 1
         self.fine_tuned_steps += taken
-        self.new_rows = taken if rows_before is None else self._rows_written(rows_before, taken)
+        self.new_rows = taken if start.rows_before is None else self._rows_written(start.rows_before, taken)
         return taken
 
     def _rows_written(self, before: tuple[int, bool], taken: int) -> int:

@@ -29,7 +29,7 @@ from sb3_active.online.lineage import Lineage
 if TYPE_CHECKING:
     from sb3_active.selection.bank import CurveBank
 
-__all__ = ["LineageCurve", "record_curve_bank", "record_lineage"]
+__all__ = ["LineageCurve", "record_curve_bank", "record_lineage", "record_lineages"]
 
 
 @dataclass
@@ -89,11 +89,42 @@ def record_lineage(
     :param tensorboard_log: point the model's SB3 logger at ``<tensorboard_log>/lineages/<lineage>``
     :return: a :class:`LineageCurve`
     """
-    if int(n_iterations) != n_iterations or n_iterations < 0:
-        raise LineageError(f"n_iterations must be an integer >= 0, got {n_iterations!r}.")
+    _check_iterations(n_iterations)
     name = name if name is not None else f"{lineage_index}_{type(model).__name__.lower()}"
     env_factory, eval_factory = resolve_env_factories(env, eval_env, fixed_reset_seed, [model])
     protocol = EvaluationProtocol(eval_steps, eval_episodes, deterministic)
+    lineage, ledger = _open_lineage(model, env_factory, eval_factory, protocol, n_iterations, train_steps, seed,
+                                    lineage_index, name, tensorboard_log)
+    values = np.full(int(n_iterations) + 1, np.nan)
+    true_values = np.full(int(n_iterations) + 1, np.nan) if true_eval_episodes else None
+    try:
+        for j in range(int(n_iterations) + 1):
+            if j > 0:
+                lineage.fine_tune(train_steps, ledger, callbacks)
+            _evaluate_into(lineage, ledger, j, values, true_values, evaluate_pretrained, true_eval_episodes)
+    finally:
+        lineage.close()
+    return _curve(name, values, true_values, ledger, model, seed, lineage_index)
+
+
+def _check_iterations(n_iterations: Any) -> None:
+    if int(n_iterations) != n_iterations or n_iterations < 0:
+        raise LineageError(f"n_iterations must be an integer >= 0, got {n_iterations!r}.")
+
+
+def _open_lineage(
+    model: OffPolicyAlgorithm,
+    env_factory: EnvFactory,
+    eval_factory: EnvFactory,
+    protocol: EvaluationProtocol,
+    n_iterations: int,
+    train_steps: int,
+    seed: int,
+    lineage_index: int,
+    name: str,
+    tensorboard_log: str | os.PathLike | None,
+) -> tuple[Lineage, BudgetLedger]:
+    """A checked lineage of ``model`` planned as a live run of ``n_iterations`` plans it, and its own ledger."""
     probe = make_checked_env(env_factory, "env")
     try:
         check_model(model, name, train_steps, probe)
@@ -109,26 +140,116 @@ def record_lineage(
         )
     eval_cost = protocol.cost_bound(lineage.eval_env)
     ledger = BudgetLedger(int(n_iterations) * (train_steps + eval_cost) + eval_cost, lineage_index + 1)
-    values = np.full(int(n_iterations) + 1, np.nan)
-    true_values = np.full(int(n_iterations) + 1, np.nan) if true_eval_episodes else None
-    try:
-        for j in range(int(n_iterations) + 1):
-            if j > 0:
-                lineage.fine_tune(train_steps, ledger, callbacks)
-            if j > 0 or evaluate_pretrained:
-                values[j] = lineage.evaluate(ledger).value
-            if true_values is not None:
-                true_values[j] = lineage.evaluate_true(int(true_eval_episodes))
-    finally:
-        lineage.close()
+    return lineage, ledger
+
+
+def _evaluate_into(
+    lineage: Lineage,
+    ledger: BudgetLedger,
+    j: int,
+    values: np.ndarray,
+    true_values: np.ndarray | None,
+    evaluate_pretrained: bool,
+    true_eval_episodes: int | None,
+) -> None:
+    if j > 0 or evaluate_pretrained:
+        values[j] = lineage.evaluate(ledger).value
+    if true_values is not None:
+        true_values[j] = lineage.evaluate_true(int(true_eval_episodes))  # type: ignore[arg-type]
+
+
+def _curve(
+    name: str,
+    values: np.ndarray,
+    true_values: np.ndarray | None,
+    ledger: BudgetLedger,
+    model: OffPolicyAlgorithm,
+    seed: int,
+    lineage_index: int,
+    engine: str = "sequential",
+) -> LineageCurve:
+    config = {"class": class_path(model), "seed": seed, "lineage_index": lineage_index}
+    if engine != "sequential":
+        config["engine"] = engine
     return LineageCurve(
         name=name,
         values=values,
         true_values=true_values,
         train_transitions=ledger.total("train"),
         eval_transitions=ledger.total("eval"),
-        config={"class": class_path(model), "seed": seed, "lineage_index": lineage_index},
+        config=config,
     )
+
+
+def record_lineages(
+    models: Sequence[OffPolicyAlgorithm],
+    env: str | EnvSpec | EnvFactory | None,
+    eval_env: str | EnvSpec | EnvFactory | None = None,
+    *,
+    n_iterations: int,
+    lineage_indices: Sequence[int],
+    names: Sequence[str] | None = None,
+    train_steps: int = 4000,
+    eval_steps: int = 1000,
+    eval_episodes: int | None = None,
+    deterministic: bool = True,
+    fixed_reset_seed: int | None = 0,
+    seed: int = 0,
+    evaluate_pretrained: bool = True,
+    true_eval_episodes: int | None = None,
+    callbacks: Sequence[Sequence[BaseCallback]] | None = None,
+    tensorboard_log: str | os.PathLike | None = None,
+) -> list[LineageCurve]:
+    """:func:`record_lineage` for several lineages of one algorithm at once, their gradient steps stacked
+    (the stacked engine, ``sb3_active.online.lockstep``): each lineage keeps its own envs, replay buffer, RNG
+    streams, evaluation and ledger, and its values equal the sequential engine's to the rounding of the
+    batched products (amplified by the environment over the iterations: close, not bit-identical).
+
+    :param models: models that can be one stack (``sb3_active.online.lockstep.lockstep_problem``)
+    :param lineage_indices: each model's position in the run's ``models`` (its seeds derive from it)
+    :param names: the lineages' names (default ``<index>_<class>``)
+    :param callbacks: each lineage's own callbacks
+    Other parameters: as :func:`record_lineage`.
+    :return: one :class:`LineageCurve` per model, ``config["engine"] == "stacked"``
+    """
+    from sb3_active.offline.stacked import stack_models
+    from sb3_active.online.lockstep import fine_tune_lockstep, lockstep_problem
+
+    _check_iterations(n_iterations)
+    models = list(models)
+    if len(lineage_indices) != len(models) or len(set(lineage_indices)) != len(models):
+        raise LineageError(f"lineage_indices must give {len(models)} distinct indices, got {list(lineage_indices)}.")
+    why = lockstep_problem(models)
+    if why is not None:
+        raise LineageError(f"these lineages cannot be recorded with the stacked engine: {why}. Fix: record them "
+                           "one by one (record_lineage, engine 'sequential').")
+    names = [f"{i}_{type(m).__name__.lower()}" for i, m in zip(lineage_indices, models, strict=True)] \
+        if names is None else list(names)
+    env_factory, eval_factory = resolve_env_factories(env, eval_env, fixed_reset_seed, models)
+    protocol = EvaluationProtocol(eval_steps, eval_episodes, deterministic)
+    opened: list[tuple[Lineage, BudgetLedger]] = []
+    n = int(n_iterations)
+    values = [np.full(n + 1, np.nan) for _ in models]
+    true_values = [np.full(n + 1, np.nan) if true_eval_episodes else None for _ in models]
+    try:
+        for m, i, name in zip(models, lineage_indices, names, strict=True):
+            opened.append(_open_lineage(m, env_factory, eval_factory, protocol, n, train_steps, seed, i, name,
+                                        tensorboard_log))
+        lineages, ledgers = [lin for lin, _ in opened], [led for _, led in opened]
+        stack = stack_models(models)
+        for j in range(n + 1):
+            if j > 0:
+                fine_tune_lockstep(lineages, stack, train_steps, ledgers, callbacks)
+            for k, (lineage, ledger) in enumerate(opened):
+                _evaluate_into(lineage, ledger, j, values[k], true_values[k], evaluate_pretrained, true_eval_episodes)
+        stack.write_back()  # the models, fine-tuned in place: every network and optimizer
+    finally:
+        for lineage, _ in opened:
+            lineage.close()
+    return [
+        _curve(name, values[k], true_values[k], opened[k][1], models[k], seed, lineage_indices[k], "stacked")
+        for k, name in enumerate(names)
+    ]
 
 
 def record_curve_bank(
