@@ -204,6 +204,15 @@ def build_parser() -> argparse.ArgumentParser:
         "pretraining every candidate first: a bank stopped midway keeps whole lineages and loses only the jobs "
         "in flight (same results)",
     )
+    p.add_argument(
+        "--engine",
+        choices=["sequential", "stacked"],
+        default="sequential",
+        help="sequential (default): each lineage fine-tuned alone, as a live run does (live == replay bit for bit); "
+        "stacked: the candidates that differ only in their learning rates fine-tuned in lockstep by one job, their "
+        "gradient steps stacked into batched matrix products (values equal to the sequential engine's to rounding, "
+        "not bit for bit; each record and the bank say which engine made them)",
+    )
     p.set_defaults(func=_bank)
 
     p = sub.add_parser(
@@ -348,6 +357,7 @@ def _bank(args: argparse.Namespace) -> int:
             progress_bar=not args.no_progress,
             allow_other_datasets=args.allow_other_datasets,
             pipeline=args.pipeline,
+            engine=args.engine,
             **_parallel_kwargs(args),
         )
         lock.release()

@@ -38,7 +38,7 @@ from sb3_active.offline.rebrac import ReBRAC
 from sb3_active.offline.stacking import Slot, StackedAdam, StackedMLP, linears_of, vector_slot
 from sb3_active.offline.td3bc import TD3BC
 
-__all__ = ["StackedBatch", "StackedModel", "stack_key", "stack_models", "stackable"]
+__all__ = ["StackedBatch", "StackedModel", "stack_key", "stack_models", "stackable", "stackable_class"]
 
 
 class StackedBatch:
@@ -717,3 +717,8 @@ class StackedCalQL(StackedCQL):
 _STACKS: dict[type, type[StackedModel]] = {
     cls.algorithm: cls for cls in (StackedAWAC, StackedIQL, StackedTD3BC, StackedReBRAC, StackedCQL, StackedCalQL)
 }
+
+
+def stackable_class(cls: type) -> bool:
+    """Whether models of ``cls`` have a stacked implementation (exactly that class, not a subclass)."""
+    return cls in _STACKS

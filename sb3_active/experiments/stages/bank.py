@@ -4,6 +4,7 @@ spends, one job per lineage (resumable: a lineage's record is committed as its j
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Callable
@@ -24,7 +25,8 @@ from sb3_active.experiments.stages.pretrain import (
 )
 from sb3_active.experiments.stages.progress import progress_callback, say
 
-__all__ = ["record_bank", "record_lineage_job", "recorded_lineage", "recorded_lineages"]
+__all__ = ["ENGINES", "record_bank", "record_lineage_job", "record_stack_job", "recorded_lineage", "recorded_lineages",
+           "stack_groups"]
 
 
 def record_lineage_job(
@@ -48,25 +50,11 @@ def record_lineage_job(
     :return: ``{"name", "index", "values": [v_0..v_N], ...}`` also written to ``out_path``; with ``pretrain``,
         also ``"pretrain_summary"`` (not written: the driver commits it as the pretraining stage does)
     """
-    from sb3_active.callbacks.user import copy_for_lineage
-    from sb3_active.offline import set_offline_data
-    from sb3_active.online.envs import dataset_env_factories
-    from sb3_active.online.lineage import safe_dirname
     from sb3_active.online.recording import record_lineage
 
     pretrain_summary = None if pretrain is None else pretrain_candidate(**pretrain, progress=progress)
-    candidate = CandidateSpec.from_dict(spec)
-    data = load_job_data(config["dataset"]["id"], config.get("env_wrappers"))
-    cls = algorithm_registry()[candidate.algo]
-    env = data.make_env(eval=False, fixed_reset_seed=config["fixed_reset_seed"])
-    model = cls.load(model_path, env=env, device=config["device"])
-    set_offline_data(model, data)
-    callback = progress_callback(progress, n_iterations * config["train_steps"])
-    # the candidate's zoo callbacks, one fresh set for its lineage, as live; save paths under
-    # <path>/bank/<lineage>, so a curve bank never overwrites the live run's files (<path>/<lineage>)
-    where = os.path.join("bank", safe_dirname(index, candidate.name))
-    callbacks = [copy_for_lineage(c, where) for c in build_callbacks(candidate)]
-    train_env, eval_env = dataset_env_factories(data, config["fixed_reset_seed"])
+    data, train_env, eval_env = _job_data(config)
+    candidate, model, callbacks = _job_lineage(spec, index, model_path, config, data, n_iterations, progress)
     start = time.perf_counter()
     result = record_lineage(
         model,
@@ -81,22 +69,155 @@ def record_lineage_job(
         lineage_index=index,
         name=candidate.name,
         tensorboard_log=tensorboard_log,
-        callbacks=[*callbacks, *(() if callback is None else (callback,))],
+        callbacks=callbacks,
         true_eval_episodes=true_eval_episodes,
     )
-    record = {
-        "name": candidate.name,
+    record = _record(candidate.name, index, seed, n_iterations, true_eval_episodes, time.perf_counter() - start,
+                     result, dataset_sha256)
+    write_json(Path(out_path), record)
+    return record if pretrain_summary is None else {**record, "pretrain_summary": pretrain_summary}
+
+
+def record_stack_job(
+    specs: list[dict[str, Any]],
+    indices: list[int],
+    model_paths: list[str],
+    config: dict[str, Any],
+    seed: int,
+    n_iterations: int,
+    out_paths: list[str],
+    tensorboard_log: str | None = None,
+    true_eval_episodes: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    dataset_sha256: str | None = None,
+    pretrains: list[dict[str, Any] | None] | None = None,
+) -> dict[str, Any]:
+    """Job of the stacked engine: several pretrained candidates of one algorithm fine-tuned in lockstep, their
+    gradient steps stacked (``sb3_active.online.recording.record_lineages``), each lineage's values recorded.
+
+    :param pretrains: per candidate, :func:`record_lineage_job`'s ``pretrain`` (or ``None``)
+    :return: ``{"items": [each lineage's record, as record_lineage_job returns it], "seconds": ...}``; each record
+        is written to its ``out_paths`` entry and says ``"engine": "stacked"`` and the lineages it shared its
+        stack with
+    """
+    from sb3_active.online.recording import record_lineages
+
+    pretrains = pretrains or [None] * len(specs)
+    summaries = [None if p is None else pretrain_candidate(**p, progress=progress) for p in pretrains]
+    data, train_env, eval_env = _job_data(config)
+    loaded = [_job_lineage(spec, index, path, config, data, n_iterations, progress)
+              for spec, index, path in zip(specs, indices, model_paths, strict=True)]
+    names = [candidate.name for candidate, _, _ in loaded]
+    start = time.perf_counter()
+    curves = record_lineages(
+        [model for _, model, _ in loaded],
+        env=train_env,
+        eval_env=eval_env,
+        n_iterations=n_iterations,
+        lineage_indices=indices,
+        names=names,
+        train_steps=config["train_steps"],
+        eval_steps=config["eval_steps"],
+        eval_episodes=config["eval_episodes"],
+        fixed_reset_seed=config["fixed_reset_seed"],
+        seed=seed,
+        tensorboard_log=tensorboard_log,
+        callbacks=[callbacks for _, _, callbacks in loaded],
+        true_eval_episodes=true_eval_episodes,
+    )
+    seconds = time.perf_counter() - start
+    items = []
+    for k, curve in enumerate(curves):
+        record = {**_record(names[k], indices[k], seed, n_iterations, true_eval_episodes, seconds, curve,
+                            dataset_sha256), "engine": "stacked", "stack": names}
+        write_json(Path(out_paths[k]), record)
+        items.append(record if summaries[k] is None else {**record, "pretrain_summary": summaries[k]})
+    return {"items": items, "seconds": seconds}
+
+
+def _job_data(config: dict[str, Any]) -> tuple[Any, Any, Any]:
+    """A job's dataset and its training / evaluation env factories."""
+    from sb3_active.online.envs import dataset_env_factories
+
+    data = load_job_data(config["dataset"]["id"], config.get("env_wrappers"))
+    train_env, eval_env = dataset_env_factories(data, config["fixed_reset_seed"])
+    return data, train_env, eval_env
+
+
+def _job_lineage(
+    spec: dict[str, Any],
+    index: int,
+    model_path: str,
+    config: dict[str, Any],
+    data: Any,
+    n_iterations: int,
+    progress: Callable[[int], None] | None,
+) -> tuple[CandidateSpec, Any, list[Any]]:
+    """A pretrained candidate loaded for its lineage: the spec, the model (its offline data attached) and its
+    callbacks (its zoo callbacks, a fresh set for its lineage as live, and the job's progress report)."""
+    from sb3_active.callbacks.user import copy_for_lineage
+    from sb3_active.offline import set_offline_data
+    from sb3_active.online.lineage import safe_dirname
+
+    candidate = CandidateSpec.from_dict(spec)
+    cls = algorithm_registry()[candidate.algo]
+    env = data.make_env(eval=False, fixed_reset_seed=config["fixed_reset_seed"])
+    model = cls.load(model_path, env=env, device=config["device"])
+    set_offline_data(model, data)
+    callback = progress_callback(progress, n_iterations * config["train_steps"])
+    # save paths under <path>/bank/<lineage>, so a curve bank never overwrites the live run's files (<path>/<lineage>)
+    where = os.path.join("bank", safe_dirname(index, candidate.name))
+    callbacks = [copy_for_lineage(c, where) for c in build_callbacks(candidate)]
+    return candidate, model, [*callbacks, *(() if callback is None else (callback,))]
+
+
+def _record(
+    name: str,
+    index: int,
+    seed: int,
+    n_iterations: int,
+    true_eval_episodes: int | None,
+    seconds: float,
+    curve: Any,
+    dataset_sha256: str | None,
+) -> dict[str, Any]:
+    return {
+        "name": name,
         "index": index,
         "seed": seed,
         "n_iterations": n_iterations,
         "true_eval_episodes": true_eval_episodes,
-        "seconds": time.perf_counter() - start,
-        "values": [float(x) for x in result.values],
-        "true_values": None if result.true_values is None else [float(x) for x in result.true_values],
+        "seconds": seconds,
+        "values": [float(x) for x in curve.values],
+        "true_values": None if curve.true_values is None else [float(x) for x in curve.true_values],
         "dataset_sha256": dataset_sha256,
     }
-    write_json(Path(out_path), record)
-    return record if pretrain_summary is None else {**record, "pretrain_summary": pretrain_summary}
+
+
+#: the engines that record a curve bank: each lineage alone (what a live run does), or lockstep stacks
+ENGINES = ("sequential", "stacked")
+_LEARNING_RATES = ("learning_rate", "actor_learning_rate", "online_learning_rate")
+
+
+def stack_groups(config: ExperimentConfig, items: list[int]) -> list[list[int]]:
+    """The stacked engine's jobs: ``items`` grouped by candidates that differ in their learning rates only
+    (same algorithm, policy and every other hyperparameter, the batch size included: a stack of equal batches
+    wastes no arithmetic on padded rows), in item order; an algorithm without a stacked implementation, or a
+    candidate with zoo callbacks, runs alone."""
+    from sb3_active.offline.stacked import stackable_class
+
+    groups: dict[str, list[int]] = {}
+    alone = []
+    for i in items:
+        candidate = config.candidates[i]
+        if not stackable_class(algorithm_registry()[candidate.algo]) or candidate.callbacks:
+            alone.append([i])
+            continue
+        rest = {k: v for k, v in candidate.hyperparams.items() if k not in _LEARNING_RATES}
+        key = json.dumps([candidate.algo, candidate.policy, rest, candidate.pretrain_steps], sort_keys=True,
+                         default=repr)
+        groups.setdefault(key, []).append(i)
+    return sorted([*groups.values(), *alone], key=lambda g: g[0])
 
 
 def recorded_lineage(
@@ -174,6 +295,7 @@ def record_bank(
     progress_bar: bool = True,
     allow_other_datasets: bool = False,
     pipeline: bool = False,
+    engine: str = "sequential",
 ) -> Path:
     """Record a curve bank: every candidate fine-tuned alone for N iterations (resumable, parallel).
 
@@ -191,12 +313,19 @@ def record_bank(
         pretraining as ``pretrain_candidates``, committed as it does), so that a run stopped midway keeps whole
         lineages, each with its pretraining, and loses only the jobs in flight; without it every candidate whose
         lineage is not recorded must be pretrained already
+    :param engine: ``"sequential"`` (default): each lineage fine-tuned alone, as a live run fine-tunes it, so that a
+        live run and the bank give the same values bit for bit; ``"stacked"``: the candidates that differ only in
+        their learning rates (:func:`stack_groups`) fine-tuned in lockstep by one job, their gradient steps
+        stacked (``sb3_active.online.lockstep``): values equal to the sequential engine's to rounding, not bit
+        for bit. Each record, and the bank's metadata, says which engine made it
 
     :return: path of ``bank.json``
     """
     from sb3_active.online.fingerprints import dataset_fingerprint
     from sb3_active.selection.bank import CurveBank
 
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}.")
     plan = online_plan(config, data)
     eval_cost = plan.eval_cost
     n = plan.n_iterations if n_iterations is None else int(n_iterations)
@@ -212,29 +341,52 @@ def record_bank(
     def finished(i: int) -> dict[str, Any] | None:
         return done.get(i)
 
-    def make_job(i: int) -> tuple[Job, int]:
+    def job_kwargs(i: int) -> dict[str, Any]:
         candidate = config.candidates[i]
         pretrain = None
         if pipeline and pretrained_summary(config, paths, i) is None:
             pretrain = pretrain_job_kwargs(config, seed, paths, i, fine_tune_horizon)
+        return {
+            "spec": candidate.to_dict(),
+            "index": i,
+            "model_path": str(paths.model_path(candidate.name).resolve()),
+            "out_path": str(out_path(i).resolve()),
+            "pretrain": pretrain,
+        }
+
+    shared = {
+        "config": {**config.to_dict(), "dataset": {**config.dataset.to_dict(), "id": dataset_ref(config)}},
+        "seed": int(seed),
+        "n_iterations": n,
+        "tensorboard_log": str((paths.tensorboard / "bank").resolve()),
+        "true_eval_episodes": true_eval_episodes,
+        "dataset_sha256": dataset_sha,
+    }
+
+    def steps_of(kwargs: dict[str, Any]) -> int:
+        return n * config.train_steps + (config.candidates[kwargs["index"]].pretrain_steps if kwargs["pretrain"] else 0)
+
+    def make_job(i: int) -> tuple[Job, int]:
+        kwargs = job_kwargs(i)
+        name = f"{'pretrain + ' if kwargs['pretrain'] else ''}record {config.candidates[i].name}"
+        return Job(name=name, function=record_lineage_job, kwargs={**kwargs, **shared}), steps_of(kwargs)
+
+    def make_group_job(items: list[int]) -> tuple[Job, int]:
+        each = [job_kwargs(i) for i in items]
+        names = " + ".join(config.candidates[i].name for i in items)
         job = Job(
-            name=f"{'pretrain + ' if pretrain else ''}record {candidate.name}",
-            function=record_lineage_job,
+            name=f"{'pretrain + ' if any(k['pretrain'] for k in each) else ''}record stacked {names}",
+            function=record_stack_job,
             kwargs={
-                "spec": candidate.to_dict(),
-                "index": i,
-                "model_path": str(paths.model_path(candidate.name).resolve()),
-                "config": {**config.to_dict(), "dataset": {**config.dataset.to_dict(), "id": dataset_ref(config)}},
-                "seed": int(seed),
-                "n_iterations": n,
-                "out_path": str(out_path(i).resolve()),
-                "tensorboard_log": str((paths.tensorboard / "bank").resolve()),
-                "true_eval_episodes": true_eval_episodes,
-                "dataset_sha256": dataset_sha,
-                "pretrain": pretrain,
+                "specs": [k["spec"] for k in each],
+                "indices": items,
+                "model_paths": [k["model_path"] for k in each],
+                "out_paths": [k["out_path"] for k in each],
+                "pretrains": [k["pretrain"] for k in each],
+                **shared,
             },
         )
-        return job, n * config.train_steps + (candidate.pretrain_steps if pretrain else 0)
+        return job, sum(steps_of(k) for k in each)
 
     def commit(i: int, rec: dict[str, Any]) -> tuple[dict[str, Any], str]:
         # the job wrote its record (out_path) itself, atomically; a pretraining it did is committed here
@@ -249,14 +401,18 @@ def record_bank(
         make_job=make_job,
         commit=commit,
         announce=lambda n_jobs: say(
-            f"Recording {n_jobs} of {len(config.candidates)} lineages for {n} iterations on backend '{backend}'"
+            f"Recording {len(config.candidates) - len(done)} of {len(config.candidates)} lineages for {n} iterations "
+            f"on backend '{backend}'"
+            + (f", engine 'stacked' ({n_jobs} jobs)" if engine == "stacked" else "")
             + (" (each job pretrains its candidate first where it is not pretrained)" if pipeline and n_jobs else "")
         ),
-        desc=lambda n_jobs: f"curve bank, {n_jobs} lineages",
+        desc=lambda n_jobs: f"curve bank, {len(config.candidates) - len(done)} lineages",
         progress_bar=progress_bar,
         backend=backend,
         workers=workers,
         address=address,
+        group=(lambda items: stack_groups(config, items)) if engine == "stacked" else None,
+        make_group_job=make_group_job,
     )
     assert all(r is not None for r in records)
     pseudo_value = config.pseudo_value
@@ -266,6 +422,8 @@ def record_bank(
     # a record without a dataset hash predates that field: it was made in this run dir, on its dataset
     lineage_sha = [r.get("dataset_sha256") or dataset_sha for r in records]  # type: ignore[union-attr]
     mixed = any(sha != dataset_sha for sha in lineage_sha)
+    # a record without an engine was made alone (the sequential engine; a stack of one is recorded alone too)
+    engines = [r.get("engine", "sequential") for r in records]  # type: ignore[union-attr]
     bank = CurveBank(
         values=[r["values"] for r in records],  # type: ignore[index]
         true_values=[r["true_values"] for r in records] if has_true else None,  # type: ignore[index]
@@ -284,6 +442,9 @@ def record_bank(
             "dataset_sha256": dataset_sha,
             # lineages carried in from another run dir whose dataset differs (allow_other_datasets): which
             **({"mixed_datasets": True, "lineage_dataset_sha256": lineage_sha} if mixed else {}),
+            # which engine recorded the lineages (record_bank's engine): one word, or each lineage's
+            "engine": engines[0] if len(set(engines)) == 1 else "mixed",
+            **({"lineage_engines": engines} if len(set(engines)) > 1 else {}),
             **({} if config.eval_episodes is None else {"eval_episodes": config.eval_episodes}),
             # the live run evaluated every π⁰ first: replay it with replay(..., evaluate_pretrained=True)
             **({"evaluate_pretrained": True} if config.evaluate_pretrained else {}),

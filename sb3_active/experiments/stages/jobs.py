@@ -29,6 +29,8 @@ def run_stage_jobs(
     backend: str,
     workers: int | None,
     address: str | None,
+    group: Callable[[list[int]], list[list[int]]] | None = None,
+    make_group_job: Callable[[list[int]], tuple[Job, int]] | None = None,
 ) -> list[Any]:
     """Items ``0 .. n_items - 1`` of a stage: the finished ones read back, the others run as jobs and committed.
 
@@ -40,28 +42,44 @@ def run_stage_jobs(
         and returns ``(the item's result, the name the bar shows as the last one done)``
     :param announce: told how many jobs will run (``0`` included), before they run
     :param desc: the progress bar's description, for that number of jobs
+    :param group: split the unfinished items into groups, each run by one job (``make_group_job(items)``, whose
+        result is ``{"items": [each item's result, in the group's order], "seconds": ...}``); a group of one
+        item runs as ``make_job(item)``
     :return: every item's result, in item order
     """
     results: list[Any] = [None] * n_items
     jobs: list[Job] = []
-    item_of_job: list[int] = []
+    items_of_job: list[list[int]] = []
     total = 0
+    pending = []
     for i in range(n_items):
         done = finished(i)
         if done is not None:
             results[i] = done
             continue
-        job, steps = make_job(i)
+        pending.append(i)
+    for items in [[i] for i in pending] if group is None else group(pending):
+        if len(items) == 1:
+            job, steps = make_job(items[0])
+        else:
+            assert make_group_job is not None
+            job, steps = make_group_job(items)
         jobs.append(job)
-        item_of_job.append(i)
+        items_of_job.append(items)
         total += steps
     announce(len(jobs))
     if jobs:
 
         def on_result(j: int, result: dict[str, Any]) -> str:
-            i = item_of_job[j]
-            results[i], name = commit(i, result)
-            return name
+            items = items_of_job[j]
+            if len(items) == 1:
+                results[items[0]], name = commit(items[0], result)
+                return name
+            names = []
+            for i, item_result in zip(items, result["items"], strict=True):
+                results[i], name = commit(i, item_result)
+                names.append(name)
+            return " + ".join(names)
 
         _run_jobs_with_bar(
             jobs,
