@@ -80,6 +80,10 @@ def test_the_stacked_models_are_written_back_whole(data) -> None:
         record_lineage(m, pendulum, lineage_index=i, **settings)
     models = make_models("iql", data)
     record_lineages(models, pendulum, lineage_indices=[0, 1, 2], **settings)
+    # released: every parameter has memory of its own again (the actors acted as views of the stack)
+    pointers = [p.untyped_storage().data_ptr() for m in models for p in m.policy.parameters()]
+    assert len(set(pointers)) == len(pointers)
+    assert all(p.is_contiguous() for m in models for p in m.policy.parameters())
     for a, m in zip(alone, models, strict=True):
         for key, value in a.policy.state_dict().items():
             if value.is_floating_point():

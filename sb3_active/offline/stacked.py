@@ -261,6 +261,19 @@ class StackedModel:
             for tensor, sl, value in saved:
                 tensor.detach()[sl] = value
 
+    def bind_actors(self) -> None:
+        """Make the models' actors views of the stacked actor (``Slot.bind``): they act with the newest weights,
+        copied never; :meth:`release` undoes it."""
+        for slot in self._actor_slots():
+            slot.bind()
+
+    def release(self) -> None:
+        """Write everything back (:meth:`write_back`) and give the models' actors their own memory again: the
+        models are then independent of the stack."""
+        self.write_back()
+        for slot in self._actor_slots():
+            slot.unbind()
+
     def write_back(self, models: Sequence[int] | None = None, actor_only: bool = False) -> None:
         """Copy the stacked weights (and, unless ``actor_only``, every network and the Adam moments) into the
         models: all of them, or those listed."""

@@ -48,6 +48,8 @@ class Slot:
             blocks = [gather([t.detach() for t in src]) for src in self.sources]
         self.rows = int(blocks[0].shape[0])
         self.param = nn.Parameter(th.cat(blocks).contiguous(), requires_grad=requires_grad)
+        #: whether the models' tensors are views of the stacked rows (:meth:`bind`)
+        self.bound = False
 
     @property
     def n_models(self) -> int:
@@ -68,8 +70,29 @@ class Slot:
             blocks.append(self.gather(values))  # type: ignore[arg-type]
         return th.cat(blocks).contiguous()
 
+    def bind(self) -> None:
+        """Make the models' tensors views of their stacked rows, so that they see every stacked update without a
+        copy (an actor that acts between stacked steps); :meth:`unbind` gives them their own memory again."""
+        if self.bound:
+            return
+        with th.no_grad():
+            for k, srcs in enumerate(self.sources):
+                for target, view in zip(srcs, self.scatter(self.block(k).detach(), srcs), strict=True):
+                    target.data = view
+        self.bound = True
+
+    def unbind(self) -> None:
+        if not self.bound:
+            return
+        for srcs in self.sources:
+            for target in srcs:
+                target.data = target.data.clone(memory_format=th.contiguous_format)
+        self.bound = False
+
     def write_back(self, models: Sequence[int] | None = None) -> None:
         """Copy the stacked values into the models' own tensors (all models, or those listed)."""
+        if self.bound:
+            return  # the models' tensors are the stacked rows
         with th.no_grad():
             for k in range(self.n_models) if models is None else models:
                 for target, value in zip(self.sources[k], self.scatter(self.block(k).detach(), self.sources[k]),

@@ -84,8 +84,8 @@ def fine_tune_lockstep(
     """One iteration of every lineage (``train_steps`` transitions each), their updates stacked.
 
     What each lineage does is :meth:`Lineage.fine_tune`'s, with ``train`` taken as a stacked step; the
-    models' actors are kept current (they act), their other networks and optimizers are the stack's until
-    ``stack.write_back()``.
+    models' actors are views of the stacked actor (``stack.bind_actors``: they act with its newest weights), their
+    other networks and optimizers are the stack's until ``stack.release()`` (or ``write_back``).
 
     :param lineages: the lineages, in the order of ``stack.models``
     :param ledgers: each lineage's ledger (one ledger may serve several)
@@ -95,6 +95,7 @@ def fine_tune_lockstep(
     if [lin.model for lin in lineages] != stack.models:
         raise ValueError("the lineages must be the stack's models, in its order")
     callbacks = [()] * len(lineages) if callbacks is None else callbacks
+    stack.bind_actors()  # the models act with the stacked actor's rows, updated in place: no copies per step
     starts, lists, totals, streams = [], [], [], []
     with isolated_rng():
         for lineage, ledger, cbs in zip(lineages, ledgers, callbacks, strict=True):
@@ -145,8 +146,8 @@ def fine_tune_lockstep(
 
 def _prepare_train(model: Any, stack: StackedModel, steps: int) -> tuple[list[Any], list[Any]]:
     """``OfflineAlgorithm.train``'s opening for ``steps`` gradient steps, with the model's streams in place:
-    training mode, online phase, learning rates; then its batches and its noise, drawn in its own order."""
-    model.policy.set_training_mode(True)
+    online phase, learning rates; then its batches and its noise, drawn in its own order. (Not the training mode:
+    the stacked step does not run the model's modules, and the stackable networks have no dropout or batch norm.)"""
     model._online_phase = True
     model._update_learning_rates()
     size = train_batch_size(model)
@@ -174,7 +175,6 @@ def _stacked_train(stack: StackedModel, batches: list[list[Any] | None], noises:
             stack.models[k].n_online_steps += 1
             for key, value in loss.items():
                 history[k].setdefault(key, []).append(value)
-    stack.write_back(active, actor_only=True)  # the actors act in the next collection
     for k in active:
         model = stack.models[k]
         model._online_phase = False

@@ -242,7 +242,7 @@ def record_lineages(
                 fine_tune_lockstep(lineages, stack, train_steps, ledgers, callbacks)
             for k, (lineage, ledger) in enumerate(opened):
                 _evaluate_into(lineage, ledger, j, values[k], true_values[k], evaluate_pretrained, true_eval_episodes)
-        stack.write_back()  # the models, fine-tuned in place: every network and optimizer
+        stack.release()  # the models, fine-tuned in place: every network and optimizer, independent of the stack
     finally:
         for lineage, _ in opened:
             lineage.close()
