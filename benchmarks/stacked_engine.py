@@ -56,6 +56,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--work", default=str(ROOT / "benchmarks" / "work" / "stacked_engine"))
     p.add_argument("--results", default=str(RESULTS))
     p.add_argument("--tag", default="stacked_engine")
+    p.add_argument("--device", default="cpu", help="torch device of every model (cuda on a GPU machine)")
     p.add_argument("--load-note", default="", help="what else ran (measure on a quiet machine)")
     return p.parse_args(argv)
 
@@ -67,6 +68,7 @@ def write_config(args: argparse.Namespace, work: Path) -> tuple[Path, str]:
                                         *(["--train-steps", str(args.train_steps)] if args.train_steps else []),
                                         *(["--eval-steps", str(args.eval_steps)] if args.eval_steps else [])])
     config = mini_suite.study_config(spec, suite_args)
+    config[spec.name]["device"] = args.device
     path = work / "config.yml"
     path.write_text(yaml.safe_dump(config, sort_keys=False))
     return path, spec.name
@@ -135,6 +137,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out["speedup_wall"] = seq["wall_s"] / stk["wall_s"]
     out["speedup_cpu"] = seq["cpu_s"] / stk["cpu_s"]
     out["meta"] = {**mini_suite.machine_meta(), "load_note": args.load_note, "dataset": args.dataset,
+                   "device": args.device,
                    "pretrain_steps": args.pretrain_steps, "n_iterations": args.n_iterations,
                    "command": "python benchmarks/stacked_engine.py " + shlex.join(
                        argv if argv is not None else sys.argv[1:])}
@@ -154,7 +157,7 @@ def markdown(out: dict[str, Any], config: dict[str, Any]) -> str:
         f"Command: `{meta['command']}`",
         "",
         (f"Machine: {meta['machine']}, load average {meta['load']} at the end; {meta['load_note'] or 'load not noted'}. "
-        f"Code: {meta['git']}, {meta['date']}."),
+        f"Code: {meta['git']}, {meta['date']}. Device: {meta.get('device', 'cpu')}."),
         "",
         (f"Bank: {meta['dataset']}, the mini grid ({len(seq['values'])} candidates, 2x64 networks), "
         f"{meta['n_iterations']} iteration(s) of {config['train_steps']} training + {config['eval_steps']} evaluation "

@@ -70,8 +70,9 @@ class StackedBatch:
         self.returns_to_go: th.Tensor | None = fields["returns_to_go"]
         self.next_actions: th.Tensor | None = fields["next_actions"]
         self.next_action_mask: th.Tensor | None = fields["next_action_mask"]
-        size = th.tensor(sizes, dtype=th.float32)
-        self.mask = (th.arange(width).view(1, -1) < size.view(-1, 1)).float().unsqueeze(-1)
+        device = template.observations.device
+        size = th.tensor(sizes, dtype=th.float32, device=device)
+        self.mask = (th.arange(width, device=device).view(1, -1) < size.view(-1, 1)).float().unsqueeze(-1)
         self.count = size.clamp(min=1.0)
 
     def mean(self, x: th.Tensor) -> th.Tensor:
@@ -87,10 +88,10 @@ def _pad(rows: Sequence[th.Tensor], width: int) -> th.Tensor:
 
 
 def _stack_noise(noises: Sequence[dict[str, th.Tensor] | None], shapes: dict[str, tuple[int, ...]],
-                 width: int) -> dict[str, th.Tensor]:
+                 width: int, device: th.device) -> dict[str, th.Tensor]:
     out = {}
     for key, tail in shapes.items():
-        rows = [th.zeros(width, *tail) if n is None else n[key] for n in noises]
+        rows = [th.zeros(width, *tail, device=device) if n is None else n[key] for n in noises]
         out[key] = _pad(rows, width)
     return out
 
@@ -226,7 +227,8 @@ class StackedModel:
         batch = StackedBatch(batches, template)
         width = batch.observations.shape[1]
         tails = self.noise_tail(self.models[0])
-        stacked_noise = _stack_noise([n if a else None for n, a in zip(noises, active, strict=True)], tails, width)
+        stacked_noise = _stack_noise([n if a else None for n, a in zip(noises, active, strict=True)], tails, width,
+                                     batch.observations.device)
         for model, on in zip(self.models, active, strict=True):
             if on:
                 model._n_updates += 1
@@ -394,7 +396,7 @@ class StackedAWAC(_GaussianActorMixin, StackedModel):
 
     def draw_noise(self, model: Any, batch_size: int) -> dict[str, th.Tensor]:
         tail = self.noise_tail(model)
-        return {key: th.randn(batch_size, *shape) for key, shape in tail.items()}
+        return {key: th.randn(batch_size, *shape, device=model.device) for key, shape in tail.items()}
 
     def _step(self, batch: StackedBatch, noise: dict[str, th.Tensor], active: list[bool]) -> dict[str, th.Tensor]:
         obs, actions = batch.observations, batch.actions
@@ -454,7 +456,7 @@ class StackedIQL(_GaussianActorMixin, StackedModel):
 
     def _step(self, batch: StackedBatch, noise: dict[str, th.Tensor], active: list[bool]) -> dict[str, th.Tensor]:
         obs, actions = batch.observations, batch.actions
-        scale = th.tensor([float(m.reward_scale_value) for m in self.models]).view(-1, 1, 1)
+        scale = th.tensor([float(m.reward_scale_value) for m in self.models], device=obs.device).view(-1, 1, 1)
         rewards = batch.rewards * scale
         with th.no_grad():
             q_target = self.critic_target(_sa(obs, actions)).amin(dim=1)
@@ -513,7 +515,7 @@ class StackedTD3BC(StackedModel):
         return {"target": (self.act_dim,)}
 
     def draw_noise(self, model: Any, batch_size: int) -> dict[str, th.Tensor]:
-        return {"target": th.randn(batch_size, self.act_dim)}
+        return {"target": th.randn(batch_size, self.act_dim, device=model.device)}
 
     def _next_value(self, batch: StackedBatch, next_actions: th.Tensor, next_q: th.Tensor) -> th.Tensor:
         return next_q
@@ -559,7 +561,9 @@ class StackedReBRAC(StackedTD3BC):
 
     def _coefficients(self) -> tuple[th.Tensor, th.Tensor]:
         pairs = [m.bc_coefficients() for m in self.models]
-        return (th.tensor([a for a, _ in pairs]).view(-1, 1, 1), th.tensor([c for _, c in pairs]).view(-1, 1, 1))
+        device = self.models[0].device
+        return (th.tensor([a for a, _ in pairs], device=device).view(-1, 1, 1),
+                th.tensor([c for _, c in pairs], device=device).view(-1, 1, 1))
 
     def _next_value(self, batch: StackedBatch, next_actions: th.Tensor, next_q: th.Tensor) -> th.Tensor:
         beta_critic = self._coefficients()[1]
@@ -628,11 +632,12 @@ class StackedCQL(StackedModel):
 
     def draw_noise(self, model: Any, batch_size: int) -> dict[str, th.Tensor]:
         k, a = self.n_samples, self.act_dim
-        out = {"pi": th.randn(batch_size, k, a), "pi_next": th.randn(batch_size, k, a),
-               "random": th.empty(batch_size, k, a).uniform_(-1.0, 1.0)}
+        d = model.device
+        out = {"pi": th.randn(batch_size, k, a, device=d), "pi_next": th.randn(batch_size, k, a, device=d),
+               "random": th.empty(batch_size, k, a, device=d).uniform_(-1.0, 1.0)}
         if self.backup == "sampled":
-            out["backup"] = th.randn(batch_size, a)
-        out["actor"] = th.randn(batch_size, a)
+            out["backup"] = th.randn(batch_size, a, device=d)
+        out["actor"] = th.randn(batch_size, a, device=d)
         return out
 
     def _dist(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:

@@ -306,7 +306,8 @@ class StackedAdam:
             self.exp_avg.append(moments[0])
             self.exp_avg_sq.append(moments[1])
         #: Adam steps taken per model
-        self.steps = th.tensor(steps, dtype=th.float64)
+        # float64 on the parameters' device (a float64 scalar per model: exact step counts, cheap bias corrections)
+        self.steps = th.tensor(steps, dtype=th.float64, device=params[0].device)
         self._params = params
         self._expand = [(s.rows, s.param.dim()) for s in self.slots]
         assert len(self.steps) == k
@@ -326,7 +327,7 @@ class StackedAdam:
             raise RuntimeError("a stacked parameter has no gradient")
         grads = [p.grad for p in params]
         self.steps += 1.0
-        lr = th.tensor(self.learning_rates(), dtype=th.float64)
+        lr = th.tensor(self.learning_rates(), dtype=th.float64, device=self.steps.device)
         bias1 = 1.0 - self.beta1**self.steps
         bias2_sqrt = (1.0 - self.beta2**self.steps).sqrt()
         step_size = (lr / bias1).float()
