@@ -6,17 +6,14 @@ from __future__ import annotations
 
 import copy
 
-import gymnasium as gym
-import numpy as np
 import pytest
 import torch as th
-from gymnasium import spaces
 
 from sb3_active.offline import AWAC, CQL, IQL, TD3BC, CalQL, ReBRAC
 from sb3_active.offline.buffers import OfflineReplaySamples
 from sb3_active.offline.stacked import stack_key, stack_models, stackable
+from tests.test_offline_gradient_steps import ACT_DIM, OBS_DIM, _Env
 
-OBS_DIM, ACT_DIM = 3, 2
 SCALE_TOL = 1e-5  # of each tensor's largest entry: rounding differences are ~3e-7 of it
 
 
@@ -24,18 +21,6 @@ def assert_close(x: th.Tensor, y: th.Tensor, what: str) -> None:
     scale = float(y.abs().max()) if y.numel() else 0.0
     diff = float((x - y).abs().max()) if y.numel() else 0.0
     assert diff <= SCALE_TOL * scale + 1e-9, f"{what}: differs by {diff:.3g} (largest entry {scale:.3g})"
-
-
-class _Env(gym.Env):
-    observation_space = spaces.Box(-1.0, 1.0, (OBS_DIM,), np.float32)
-    action_space = spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        return np.zeros(OBS_DIM, np.float32), {}
-
-    def step(self, action):
-        return np.zeros(OBS_DIM, np.float32), 0.0, True, False, {}
 
 
 def random_batch(rows: int, seed: int, cls: type) -> OfflineReplaySamples:

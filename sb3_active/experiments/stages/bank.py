@@ -61,10 +61,7 @@ def record_lineage_job(
         env=train_env,
         eval_env=eval_env,
         n_iterations=n_iterations,
-        train_steps=config["train_steps"],
-        eval_steps=config["eval_steps"],
-        eval_episodes=config["eval_episodes"],
-        fixed_reset_seed=config["fixed_reset_seed"],
+        **_protocol(config),
         seed=seed,
         lineage_index=index,
         name=candidate.name,
@@ -116,10 +113,7 @@ def record_stack_job(
         n_iterations=n_iterations,
         lineage_indices=indices,
         names=names,
-        train_steps=config["train_steps"],
-        eval_steps=config["eval_steps"],
-        eval_episodes=config["eval_episodes"],
-        fixed_reset_seed=config["fixed_reset_seed"],
+        **_protocol(config),
         seed=seed,
         tensorboard_log=tensorboard_log,
         callbacks=[callbacks for _, _, callbacks in loaded],
@@ -133,6 +127,11 @@ def record_stack_job(
         write_json(Path(out_paths[k]), record)
         items.append(record if summaries[k] is None else {**record, "pretrain_summary": summaries[k]})
     return {"items": items, "seconds": seconds}
+
+
+def _protocol(config: dict[str, Any]) -> dict[str, Any]:
+    """The iteration and evaluation settings of a job's lineages, from the experiment config."""
+    return {key: config[key] for key in ("train_steps", "eval_steps", "eval_episodes", "fixed_reset_seed")}
 
 
 def _job_data(config: dict[str, Any]) -> tuple[Any, Any, Any]:
