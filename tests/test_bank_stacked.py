@@ -56,3 +56,24 @@ def test_a_stacked_bank_records_the_sequential_values_and_says_its_engine(tmp_pa
     assert mixed.metadata["engine"] == "mixed"
     assert mixed.metadata["lineage_engines"] == ["stacked", "sequential", "stacked", "stacked"]
     np.testing.assert_array_equal(mixed.values[1], sequential.values[1])  # alone: the sequential engine, exactly
+
+
+def test_a_group_whose_models_cannot_share_a_stack_is_recorded_alone(tmp_path: Path, monkeypatch, capsys):
+    """Grouped by their configs, checked on the loaded models: lineages that train per episode have no lockstep, so
+    the job records them one after the other, exactly as the sequential engine does."""
+    monkeypatch.chdir(tmp_path)
+    text = GRID.replace("algo: [td3bc, iql]", "algo: iql").replace(
+        "        learning_starts: 0\n", "        learning_starts: 0\n        train_freq: [1, episode]\n")
+    assert "train_freq: [1, episode]" in text
+    config = tmp_path / "episodes.yml"
+    config.write_text(textwrap.dedent(text))
+    assert main(bank_args(config, "seq")) == 0
+    assert main(bank_args(config, "stk", "--engine", "stacked")) == 0
+    err = capsys.readouterr().err
+    assert "engine 'stacked' (1 jobs)" in err and "cannot share a stack" in err and "per episode" in err
+    bank_dir = tmp_path / "stk" / "tiny" / "seed_0" / "bank"
+    stacked = CurveBank.load(bank_dir / "bank.json")
+    assert stacked.metadata["engine"] == "sequential"
+    assert all("engine" not in json.loads((bank_dir / f"lineage_{i:03d}.json").read_text()) for i in range(2))
+    sequential = CurveBank.load(tmp_path / "seq" / "tiny" / "seed_0" / "bank" / "bank.json")
+    np.testing.assert_array_equal(stacked.values, sequential.values)

@@ -94,9 +94,11 @@ def record_stack_job(
 
     :param pretrains: per candidate, :func:`record_lineage_job`'s ``pretrain`` (or ``None``)
     :return: ``{"items": [each lineage's record, as record_lineage_job returns it], "seconds": ...}``; each record
-        is written to its ``out_paths`` entry and says ``"engine": "stacked"`` and the lineages it shared its
-        stack with
+        is written to its ``out_paths`` entry and says ``"engine": "stacked"``, the lineages it shared its stack
+        with (``"stack"``) and, as ``"seconds"``, the whole stack's time. Models that turn out not to fit one
+        stack (``lockstep_problem``) are recorded one after the other, as the sequential engine records them
     """
+    from sb3_active.online.lockstep import lockstep_problem
     from sb3_active.online.recording import record_lineages
 
     pretrains = pretrains or [None] * len(specs)
@@ -105,25 +107,40 @@ def record_stack_job(
     loaded = [_job_lineage(spec, index, path, config, data, n_iterations, progress)
               for spec, index, path in zip(specs, indices, model_paths, strict=True)]
     names = [candidate.name for candidate, _, _ in loaded]
+    why = lockstep_problem([model for _, model, _ in loaded])
+    if why is not None:  # the grouping looks at the configs; the loaded models have the last word
+        say(f"{' + '.join(names)} cannot share a stack ({why}): each is recorded alone")
     start = time.perf_counter()
-    curves = record_lineages(
-        [model for _, model, _ in loaded],
-        env=train_env,
-        eval_env=eval_env,
-        n_iterations=n_iterations,
-        lineage_indices=indices,
-        names=names,
-        **_protocol(config),
-        seed=seed,
-        tensorboard_log=tensorboard_log,
-        callbacks=[callbacks for _, _, callbacks in loaded],
-        true_eval_episodes=true_eval_episodes,
-    )
+    if why is None:
+        curves = record_lineages(
+            [model for _, model, _ in loaded],
+            env=train_env,
+            eval_env=eval_env,
+            n_iterations=n_iterations,
+            lineage_indices=indices,
+            names=names,
+            **_protocol(config),
+            seed=seed,
+            tensorboard_log=tensorboard_log,
+            callbacks=[callbacks for _, _, callbacks in loaded],
+            true_eval_episodes=true_eval_episodes,
+        )
+    else:
+        from sb3_active.online.recording import record_lineage
+
+        curves = [
+            record_lineage(model, env=train_env, eval_env=eval_env, n_iterations=n_iterations, **_protocol(config),
+                           seed=seed, lineage_index=index, name=candidate.name, tensorboard_log=tensorboard_log,
+                           callbacks=callbacks, true_eval_episodes=true_eval_episodes)
+            for (candidate, model, callbacks), index in zip(loaded, indices, strict=True)
+        ]
     seconds = time.perf_counter() - start
     items = []
     for k, curve in enumerate(curves):
-        record = {**_record(names[k], indices[k], seed, n_iterations, true_eval_episodes, seconds, curve,
-                            dataset_sha256), "engine": "stacked", "stack": names}
+        record = _record(names[k], indices[k], seed, n_iterations, true_eval_episodes, seconds, curve,
+                         dataset_sha256)
+        if why is None:
+            record.update(engine="stacked", stack=names)
         write_json(Path(out_paths[k]), record)
         items.append(record if summaries[k] is None else {**record, "pretrain_summary": summaries[k]})
     return {"items": items, "seconds": seconds}
