@@ -106,6 +106,8 @@ def test_lineages_that_cannot_share_a_stack_are_refused_before_any_step(data) ->
         record_lineages([a, b], pendulum, lineage_indices=[0, 1], n_iterations=1, train_steps=TRAIN, eval_steps=EVAL)
     with pytest.raises(LineageError, match="per episode"):
         record_lineages([b, c], pendulum, lineage_indices=[0, 1], n_iterations=1, train_steps=TRAIN, eval_steps=EVAL)
+    with pytest.raises(LineageError, match="same model twice"):
+        record_lineages([a, a], pendulum, lineage_indices=[0, 1], n_iterations=1, train_steps=TRAIN, eval_steps=EVAL)
     with pytest.raises(LineageError, match="distinct"):
         record_lineages([a, a], pendulum, lineage_indices=[0, 0], n_iterations=1, train_steps=TRAIN, eval_steps=EVAL)
     assert a.num_timesteps == 0 and b.num_timesteps == 0

@@ -219,6 +219,8 @@ def record_lineages(
     models = list(models)
     if len(lineage_indices) != len(models) or len(set(lineage_indices)) != len(models):
         raise LineageError(f"lineage_indices must give {len(models)} distinct indices, got {list(lineage_indices)}.")
+    if len({id(m) for m in models}) != len(models):
+        raise LineageError("record_lineages got the same model twice: each lineage needs its own model.")
     why = lockstep_problem(models)
     if why is not None:
         raise LineageError(f"these lineages cannot be recorded with the stacked engine: {why}. Fix: record them "
