@@ -24,8 +24,9 @@ def sb3_active_command() -> list[str]:
 
 def run_cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, MPLBACKEND="Agg")
+    # a guard against a hang, not a speed limit: on 2 loaded cores a Ray start alone has taken minutes
     proc = subprocess.run(
-        [*sb3_active_command(), *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=240, check=False
+        [*sb3_active_command(), *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600, check=False
     )
     assert proc.returncode == 0, f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
     return proc
@@ -55,6 +56,7 @@ def tiny_config(tmp_path_factory) -> Path:
     return path
 
 
+@pytest.mark.timeout(1200)  # three CLI runs, one on a Ray instance it starts: minutes on loaded cores
 def test_run_local_then_ray_same_results_and_rerun_trains_nothing(tiny_config: Path):
     cwd = tiny_config.parent
     local = run_cli(["run", str(tiny_config), "--run-dir", "local", "--workers", "2", "--no-progress"], cwd)
