@@ -128,3 +128,25 @@ def test_pipelined_bank_equals_the_two_stage_bank_and_resumes_per_lineage(record
     assert "Recording 1 of 2 lineages" in capsys.readouterr().err
     assert (seed_dir / "candidates" / "td3bc" / "model.zip").stat().st_mtime_ns == stamp
     np.testing.assert_array_equal(CurveBank.load(seed_dir / "bank" / "bank.json").values, first.values)
+
+
+def test_a_bank_recorded_in_parts_is_written_once_every_lineage_is(recorded, capsys):
+    """--lineages: a part of the bank (another machine's share, or a session's shorter jobs) is recorded and kept;
+    bank.json waits for the rest, and equals the bank recorded in one go; an index that does not exist is refused
+    before anything runs."""
+    config, bank_a = recorded
+    first = CurveBank.load(bank_a / "bank.json")
+    capsys.readouterr()
+    assert main(bank_args(config, "parts", "--pipeline", "--lineages", "7")) == 2
+    assert "--lineages 7: no such lineage" in capsys.readouterr().err
+    assert not (config.parent / "parts").exists()
+    assert main(bank_args(config, "parts", "--pipeline", "--lineages", "1")) == 0
+    out = capsys.readouterr()
+    assert "Recording 1 of 2 lineages" in out.err and "not complete yet" in out.out
+    seed_dir = config.parent / "parts" / "tiny" / "seed_0"
+    assert (seed_dir / "bank" / "lineage_001.json").is_file() and not (seed_dir / "bank" / "lineage_000.json").exists()
+    assert not (seed_dir / "bank" / "bank.json").exists()
+    assert not (seed_dir / "candidates" / "td3bc").exists()  # lineage 0 was not asked for: not pretrained
+    assert main(bank_args(config, "parts", "--pipeline")) == 0
+    assert "Recording 1 of 2 lineages" in capsys.readouterr().err
+    np.testing.assert_array_equal(CurveBank.load(seed_dir / "bank" / "bank.json").values, first.values)

@@ -213,6 +213,16 @@ def build_parser() -> argparse.ArgumentParser:
         "gradient steps stacked into batched matrix products (values equal to the sequential engine's to rounding, "
         "not bit for bit; each record and the bank say which engine made them)",
     )
+    p.add_argument(
+        "--lineages",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="I",
+        help="record only these lineages: candidate indices 0..K-1 in the config's order, the <i> of "
+        "bank/lineage_<i>.json (e.g. to share a bank between machines); bank.json is written once every lineage is "
+        "recorded",
+    )
     p.set_defaults(func=_bank)
 
     p = sub.add_parser(
@@ -328,6 +338,13 @@ def _bank(args: argparse.Namespace) -> int:
     from sb3_active.online.fingerprints import dataset_fingerprint
 
     config = _load(args)
+    if args.lineages is not None:
+        from sb3_active.errors import ConfigError
+
+        bad = sorted({i for i in args.lineages if not 0 <= i < len(config.candidates)})
+        if bad:
+            raise ConfigError(f"--lineages {' '.join(map(str, bad))}: no such lineage; the experiment has "
+                              f"{len(config.candidates)} candidates. Fix: give indices 0..{len(config.candidates) - 1}.")
     seeds = args.seed or list(config.seeds)
     # one process per seed folder, locked before the dataset is collected (the kernel drops a lock on exit)
     locks = {seed: lock_seed_dir(run_paths(config, seed, args.run_dir), "sb3-active bank") for seed in seeds}
@@ -343,9 +360,11 @@ def _bank(args: argparse.Namespace) -> int:
             n = args.n_iterations or online_plan(config, data).n_iterations
             done = recorded_lineages(config, seed, paths, n, args.true_eval_episodes,
                                      dataset_fingerprint(data)["sha256"], args.allow_other_datasets, report=False)
+            wanted = set(range(len(config.candidates))) if args.lineages is None else set(args.lineages)
             pretrain_candidates(
                 config, seed, paths, progress_bar=not args.no_progress, data=data,
-                skip=[config.candidates[i].name for i in done], **_parallel_kwargs(args)
+                skip=[c.name for i, c in enumerate(config.candidates) if i in done or i not in wanted],
+                **_parallel_kwargs(args)
             )
         bank = record_bank(
             config,
@@ -358,9 +377,13 @@ def _bank(args: argparse.Namespace) -> int:
             allow_other_datasets=args.allow_other_datasets,
             pipeline=args.pipeline,
             engine=args.engine,
+            lineages=args.lineages,
             **_parallel_kwargs(args),
         )
         lock.release()
+        if bank is None:
+            print(f"Curve bank:   not complete yet in {paths.bank} (run without --lineages to record the rest)")
+            continue
         print(f"Curve bank:   {bank}")
         print(f"Replay it:    sb3-active replay {bank}")
     return 0

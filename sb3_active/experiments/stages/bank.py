@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -312,7 +312,8 @@ def record_bank(
     allow_other_datasets: bool = False,
     pipeline: bool = False,
     engine: str = "sequential",
-) -> Path:
+    lineages: Sequence[int] | None = None,
+) -> Path | None:
     """Record a curve bank: every candidate fine-tuned alone for N iterations (resumable, parallel).
 
     Each lineage's record (``bank/lineage_<i>.json``) keeps the SHA-256 of the dataset it was recorded on.
@@ -334,8 +335,11 @@ def record_bank(
         their learning rates (:func:`stack_groups`) fine-tuned in lockstep by one job, their gradient steps
         stacked (``sb3_active.online.lockstep``): values equal to the sequential engine's to rounding, not bit
         for bit. Each record, and the bank's metadata, says which engine made it
+    :param lineages: record only these lineages (indices into the candidates), e.g. to share one bank between
+        machines or to spend a session's end on the shorter jobs; ``bank.json`` is written once every lineage is
+        recorded
 
-    :return: path of ``bank.json``
+    :return: path of ``bank.json``, or ``None`` while some lineage outside ``lineages`` is not recorded
     """
     from sb3_active.online.fingerprints import dataset_fingerprint
     from sb3_active.selection.bank import CurveBank
@@ -347,15 +351,22 @@ def record_bank(
     n = plan.n_iterations if n_iterations is None else int(n_iterations)
     dataset_sha = dataset_fingerprint(data)["sha256"]
     done = recorded_lineages(config, seed, paths, n, true_eval_episodes, dataset_sha, allow_other_datasets)
+    selected = set(range(len(config.candidates))) if lineages is None else {int(i) for i in lineages}
+    unknown = sorted(i for i in selected if not 0 <= i < len(config.candidates))
+    if unknown:
+        raise ValueError(f"lineages {unknown} do not exist: the experiment has {len(config.candidates)} candidates "
+                         f"(indices 0..{len(config.candidates) - 1}).")
+    left_out = {i for i in range(len(config.candidates)) if i not in selected and i not in done}
     if not pipeline:
-        check_pretrained(config, paths, [c.name for i, c in enumerate(config.candidates) if i not in done])
+        check_pretrained(config, paths,
+                         [c.name for i, c in enumerate(config.candidates) if i not in done and i not in left_out])
     fine_tune_horizon = plan.n_iterations * config.train_steps  # as pretrain_candidates plans it
 
     def out_path(i: int) -> Path:
         return paths.bank / f"lineage_{i:03d}.json"
 
     def finished(i: int) -> dict[str, Any] | None:
-        return done.get(i)
+        return {"left_out": True} if i in left_out else done.get(i)
 
     def job_kwargs(i: int) -> dict[str, Any]:
         candidate = config.candidates[i]
@@ -417,12 +428,13 @@ def record_bank(
         make_job=make_job,
         commit=commit,
         announce=lambda n_jobs: say(
-            f"Recording {len(config.candidates) - len(done)} of {len(config.candidates)} lineages for {n} iterations "
+            f"Recording {len(config.candidates) - len(done) - len(left_out)} of {len(config.candidates)} lineages for "
+            f"{n} iterations "
             f"on backend '{backend}'"
             + (f", engine 'stacked' ({n_jobs} jobs)" if engine == "stacked" else "")
             + (" (each job pretrains its candidate first where it is not pretrained)" if pipeline and n_jobs else "")
         ),
-        desc=lambda n_jobs: f"curve bank, {len(config.candidates) - len(done)} lineages",
+        desc=lambda n_jobs: f"curve bank, {len(config.candidates) - len(done) - len(left_out)} lineages",
         progress_bar=progress_bar,
         backend=backend,
         workers=workers,
@@ -431,6 +443,10 @@ def record_bank(
         make_group_job=make_group_job,
     )
     assert all(r is not None for r in records)
+    if left_out:
+        say(f"{len(left_out)} lineage(s) not asked for are not recorded yet ({', '.join(map(str, sorted(left_out)))}): "
+            "bank.json is written once every lineage is.")
+        return None
     pseudo_value = config.pseudo_value
     if pseudo_value is None:  # measured exactly as the live ActiveO2O run measures it, once per run dir
         pseudo_value = _bank_pseudo_value(config, int(seed), paths, data)
