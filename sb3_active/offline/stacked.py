@@ -61,7 +61,7 @@ class StackedBatch:
             rows = [ref.new_zeros((width, *ref.shape[1:])) if b is None else getattr(b, name) for b in batches]
             if any(r is None for r in rows):
                 raise ValueError(f"a batch lacks '{name}' that another batch of the stack has")
-            fields[name] = _pad(rows, width)
+            fields[name] = _pad(rows)
         self.observations: th.Tensor = fields["observations"]
         self.actions: th.Tensor = fields["actions"]
         self.next_observations: th.Tensor = fields["next_observations"]
@@ -80,11 +80,9 @@ class StackedBatch:
         return (x * self.mask).sum(dim=(1, 2)) / (self.count * x.shape[-1])
 
 
-def _pad(rows: Sequence[th.Tensor], width: int) -> th.Tensor:
-    out = pad_sequence(list(rows), batch_first=True)
-    if out.shape[1] < width:
-        out = F.pad(out, (0, 0) * (out.dim() - 2) + (0, width - out.shape[1]))
-    return out
+def _pad(rows: Sequence[th.Tensor]) -> th.Tensor:
+    """``(K, B, ...)`` from ``K`` tensors of at most ``B`` rows, the longest of them ``B`` (zero rows after)."""
+    return pad_sequence(list(rows), batch_first=True)
 
 
 def _stack_noise(noises: Sequence[dict[str, th.Tensor] | None], shapes: dict[str, tuple[int, ...]],
@@ -92,7 +90,7 @@ def _stack_noise(noises: Sequence[dict[str, th.Tensor] | None], shapes: dict[str
     out = {}
     for key, tail in shapes.items():
         rows = [th.zeros(width, *tail, device=device) if n is None else n[key] for n in noises]
-        out[key] = _pad(rows, width)
+        out[key] = _pad(rows)
     return out
 
 
@@ -276,13 +274,9 @@ class StackedModel:
         for slot in self._actor_slots():
             slot.unbind()
 
-    def write_back(self, models: Sequence[int] | None = None, actor_only: bool = False) -> None:
-        """Copy the stacked weights (and, unless ``actor_only``, every network and the Adam moments) into the
-        models: all of them, or those listed."""
-        if actor_only:
-            for slot in self._actor_slots():
-                slot.write_back(models)
-            return
+    def write_back(self, models: Sequence[int] | None = None) -> None:
+        """Copy the stacked weights of every network, and the Adam moments, into the models: all of them, or those
+        listed."""
         for slot in self.slots:
             slot.write_back(models)
         for opt in self.optimizers:

@@ -60,16 +60,6 @@ class Slot:
         t = self.param if tensor is None else tensor
         return t[k * self.rows : (k + 1) * self.rows]
 
-    def gather_from(self, tensors_of: Callable[[th.Tensor], th.Tensor | None]) -> th.Tensor | None:
-        """The stacked form of a per-source quantity (an Adam moment): ``None`` if a source has none."""
-        blocks = []
-        for src in self.sources:
-            values = [tensors_of(t) for t in src]
-            if any(v is None for v in values):
-                return None
-            blocks.append(self.gather(values))  # type: ignore[arg-type]
-        return th.cat(blocks).contiguous()
-
     def bind(self) -> None:
         """Make the models' tensors views of their stacked rows, so that they see every stacked update without a
         copy (an actor that acts between stacked steps); :meth:`unbind` gives them their own memory again."""
@@ -354,10 +344,6 @@ class StackedAdam:
             update = th._foreach_div(self.exp_avg, denom)
             th._foreach_mul_(update, sizes)
             th._foreach_sub_(params, update)
-
-    def tensors(self) -> list[th.Tensor]:
-        """Every tensor a step changes (parameters, moments): what a masked step saves and restores."""
-        return [*self._params, *self.exp_avg, *self.exp_avg_sq]
 
     def write_back(self, models: Sequence[int] | None = None) -> None:
         """Give each model's optimizer its moments and step count (the parameters: :meth:`Slot.write_back`)."""
