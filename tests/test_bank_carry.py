@@ -150,3 +150,40 @@ def test_a_bank_recorded_in_parts_is_written_once_every_lineage_is(recorded, cap
     assert main(bank_args(config, "parts", "--pipeline")) == 0
     assert "Recording 1 of 2 lineages" in capsys.readouterr().err
     np.testing.assert_array_equal(CurveBank.load(seed_dir / "bank" / "bank.json").values, first.values)
+
+
+class Stop(Exception):
+    """A kill, as far as the job can tell."""
+
+
+def test_a_lineage_stopped_midway_resumes_at_its_last_finished_iteration(recorded, monkeypatch, capsys):
+    """A --pipeline job killed inside lineage 1's third iteration leaves a checkpoint of its second (and its
+    pretraining uncommitted); the next run pretrains the candidate again, to the same weights, resumes the lineage
+    at the checkpoint (the record says so), removes it, and the bank equals the one recorded in one go."""
+    from sb3_active.online.lineage import Lineage
+
+    config, bank_a = recorded
+    first = CurveBank.load(bank_a / "bank.json")
+    (bank_a / "lineage_001.json").unlink()
+    (bank_a / "bank.json").unlink()
+    shutil.rmtree(bank_a.parent / "candidates" / "iql")
+    fine_tune = Lineage.fine_tune
+
+    def stopping(self, *args, **kwargs):
+        if self.iteration == 2:
+            raise Stop
+        return fine_tune(self, *args, **kwargs)
+
+    monkeypatch.setattr(Lineage, "fine_tune", stopping)
+    assert main(bank_args(config, "a", "--pipeline")) != 0  # the job's failure, reported
+    assert "job 'pretrain + record iql' failed" in capsys.readouterr().err
+    partial = bank_a / "lineage_001.partial"
+    assert json.loads((partial / "progress.json").read_text())["iteration"] == 2
+    assert not (bank_a / "lineage_001.json").exists()
+
+    monkeypatch.setattr(Lineage, "fine_tune", fine_tune)
+    assert main(bank_args(config, "a", "--pipeline")) == 0
+    record = json.loads((bank_a / "lineage_001.json").read_text())
+    assert record["resumed_at_iteration"] == 2 and not partial.exists()
+    assert "resumed_at_iteration" not in json.loads((bank_a / "lineage_000.json").read_text())
+    np.testing.assert_array_equal(CurveBank.load(bank_a / "bank.json").values, first.values)

@@ -4,6 +4,7 @@ fingerprints (``online.fingerprints``), buffer-row snapshots (``online.lineage``
 
 from __future__ import annotations
 
+import json
 import random
 
 import gymnasium as gym
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_active.errors import LineageError
@@ -119,3 +121,56 @@ def test_record_lineage_is_reproducible_and_charges_what_it_takes():
     ]
     assert curves[0].values.shape == (3,) and (curves[0].values == curves[1].values).all()
     assert curves[0].train_transitions == 40 and curves[0].eval_transitions == 600
+
+
+class Stop(Exception):
+    """A kill, as far as the recording can tell."""
+
+
+class StopDuringIteration(BaseCallback):
+    """Raises :class:`Stop` a few steps into the ``at``-th iteration (``learn`` call): weights and buffer have moved
+    in memory, and nothing of that iteration is on disk."""
+
+    def __init__(self, at: int, after_steps: int = 5) -> None:
+        super().__init__()
+        self.at, self.after_steps, self.learn_calls, self.steps = at, after_steps, 0, 0
+
+    def _on_training_start(self) -> None:
+        self.learn_calls += 1
+        self.steps = 0
+
+    def _on_step(self) -> bool:
+        self.steps += 1
+        if self.learn_calls == self.at and self.steps == self.after_steps:
+            raise Stop
+        return True
+
+
+def test_record_lineage_resumes_from_its_checkpoint_bit_for_bit(tmp_path):
+    """A recording stopped inside iteration 3 resumes at iteration 2's checkpoint and gives the uninterrupted
+    curve bit for bit (values, true values, transitions); a finished checkpoint returns its curve; a checkpoint
+    of another starting model is discarded, with a warning."""
+    settings = {"n_iterations": 4, "train_steps": 20, "eval_steps": 200, "seed": 4, "true_eval_episodes": 1}
+    whole = record_lineage(tiny_sac(), "Pendulum-v1", **settings)
+    folder = tmp_path / "lineage.partial"
+    with pytest.raises(Stop):
+        record_lineage(tiny_sac(), "Pendulum-v1", checkpoint_dir=folder, callbacks=[StopDuringIteration(3)],
+                       **settings)
+    progress = json.loads((folder / "progress.json").read_text())
+    assert progress["iteration"] == 2 and len(progress["values"]) == 3
+    assert sorted(p.name for p in folder.glob("model_it*")) == ["model_it2.zip"]  # older models removed
+    assert sorted(p.name for p in folder.glob("buffer_it*")) == [f"buffer_it{k}.npz" for k in range(3)]
+
+    resumed = record_lineage(tiny_sac(), "Pendulum-v1", checkpoint_dir=folder, **settings)
+    assert resumed.resumed_at == 2 and whole.resumed_at is None
+    np.testing.assert_array_equal(resumed.values, whole.values)
+    np.testing.assert_array_equal(resumed.true_values, whole.true_values)
+    assert (resumed.train_transitions, resumed.eval_transitions) == (whole.train_transitions, whole.eval_transitions)
+
+    again = record_lineage(tiny_sac(), "Pendulum-v1", checkpoint_dir=folder, **settings)  # nothing left to do
+    assert again.resumed_at == 4
+    np.testing.assert_array_equal(again.values, whole.values)
+
+    with pytest.warns(UserWarning, match=r"other settings \(start_policy_sha256 differ\)"):
+        other = record_lineage(tiny_sac(seed=1), "Pendulum-v1", checkpoint_dir=folder, **settings)
+    assert other.resumed_at is None and not (other.values == whole.values).all()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -23,8 +24,9 @@ from sb3_active.errors import LineageError
 from sb3_active.online.checks import check_model, lineage_names, offline_data_of
 from sb3_active.online.envs import EnvFactory, make_checked_env, resolve_env_factories
 from sb3_active.online.evaluation import EvaluationProtocol, measure_pseudo_value
-from sb3_active.online.fingerprints import class_path
+from sb3_active.online.fingerprints import class_path, dataset_fingerprint, policy_fingerprint
 from sb3_active.online.lineage import Lineage
+from sb3_active.online.recording_checkpoint import RecordingCheckpoint, restored_arrays
 
 if TYPE_CHECKING:
     from sb3_active.selection.bank import CurveBank
@@ -41,6 +43,7 @@ class LineageCurve:
     :param true_values: ``(N+1,)`` more accurate values (``true_eval_episodes``), else ``None``
     :param train_transitions: training transitions taken
     :param eval_transitions: evaluation transitions taken (including π⁰'s)
+    :param resumed_at: the iteration whose checkpoint the recording resumed from (``None``: recorded in one go)
     """
 
     name: str
@@ -49,6 +52,7 @@ class LineageCurve:
     train_transitions: int = 0
     eval_transitions: int = 0
     config: dict[str, Any] = field(default_factory=dict)
+    resumed_at: int | None = None
 
     def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
         return self.values if dtype is None else self.values.astype(dtype)
@@ -75,36 +79,90 @@ def record_lineage(
     true_eval_episodes: int | None = None,
     callbacks: Sequence[BaseCallback] = (),
     tensorboard_log: str | os.PathLike | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
 ) -> LineageCurve:
     """Fine-tune one lineage alone for ``n_iterations`` iterations, recording its values ``j = 0 .. N``.
 
     The job unit of curve-bank recording: with the same ``seed``, ``lineage_index``, step counts
     and evaluation settings, the values equal those the live ``ActiveO2O`` run sees for this
     lineage, whatever the schedule (``lineage_index`` must be the lineage's position in the
-    run's ``models``). The model is fine-tuned in place.
+    run's ``models``). The model is fine-tuned in place (unless the recording resumes from a checkpoint).
 
     :param n_iterations: iterations ``N``
     :param evaluate_pretrained: evaluate π⁰ too (``values[0]``), in its own RNG context
     :param true_eval_episodes: also record ``true_values`` with this many episodes per policy
     :param tensorboard_log: point the model's SB3 logger at ``<tensorboard_log>/lineages/<lineage>``
+    :param checkpoint_dir: keep a checkpoint here after every iteration (``sb3_active.online.recording_checkpoint``)
+        and resume from it: a recording stopped at any instant loses at most the iteration in flight, and the
+        resumed curve equals the uninterrupted one bit for bit. On a resume the lineage continues on the
+        checkpoint's copy of the model (``model`` then only gives its class, device and offline data). The
+        folder is left in place (a finished checkpoint returns its curve at once); delete it when done.
     :return: a :class:`LineageCurve`
     """
     _check_iterations(n_iterations)
+    n = int(n_iterations)
     name = name if name is not None else f"{lineage_index}_{type(model).__name__.lower()}"
     env_factory, eval_factory = resolve_env_factories(env, eval_env, fixed_reset_seed, [model])
     protocol = EvaluationProtocol(eval_steps, eval_episodes, deterministic)
-    lineage, ledger = _open_lineage(model, env_factory, eval_factory, protocol, n_iterations, train_steps, seed,
-                                    lineage_index, name, tensorboard_log)
-    values = np.full(int(n_iterations) + 1, np.nan)
-    true_values = np.full(int(n_iterations) + 1, np.nan) if true_eval_episodes else None
+    checkpoint = saved = None
+    if checkpoint_dir is not None:
+        checkpoint = RecordingCheckpoint(checkpoint_dir, _checkpoint_fingerprint(
+            model, n, train_steps, protocol, seed, lineage_index, name, evaluate_pretrained, true_eval_episodes))
+        saved = checkpoint.load()
+    restored = None if saved is None else (checkpoint.folder, saved["lineage"])  # type: ignore[union-attr]
+    lineage, ledger = _open_lineage(model, env_factory, eval_factory, protocol, n, train_steps, seed,
+                                    lineage_index, name, tensorboard_log, restored)
+    if saved is None:
+        values = np.full(n + 1, np.nan)
+        true_values = np.full(n + 1, np.nan) if true_eval_episodes else None
+        first = 0
+    else:
+        values, true_values = restored_arrays(saved, n, bool(true_eval_episodes))
+        ledger = BudgetLedger.from_dict(saved["ledger"])
+        first = int(saved["iteration"]) + 1
     try:
-        for j in range(int(n_iterations) + 1):
+        for j in range(first, n + 1):
             if j > 0:
                 lineage.fine_tune(train_steps, ledger, callbacks)
             _evaluate_into(lineage, ledger, j, values, true_values, evaluate_pretrained, true_eval_episodes)
+            if checkpoint is not None:
+                checkpoint.commit(j, lineage.save(checkpoint.folder), values, true_values, ledger)
     finally:
         lineage.close()
-    return _curve(name, values, true_values, ledger, model, seed, lineage_index)
+    curve = _curve(name, values, true_values, ledger, lineage.model, seed, lineage_index)
+    curve.resumed_at = None if saved is None else first - 1
+    return curve
+
+
+def _checkpoint_fingerprint(
+    model: OffPolicyAlgorithm,
+    n_iterations: int,
+    train_steps: int,
+    protocol: EvaluationProtocol,
+    seed: int,
+    lineage_index: int,
+    name: str,
+    evaluate_pretrained: bool,
+    true_eval_episodes: int | None,
+) -> dict[str, Any]:
+    """What a recording's checkpoint must have been started with to be resumed: the starting weights, the
+    offline data, the seeds and every setting that shapes the values."""
+    data = offline_data_of(model)
+    return {
+        "class": class_path(model),
+        "start_policy_sha256": policy_fingerprint(model),
+        "dataset_sha256": None if data is None else dataset_fingerprint(data)["sha256"],
+        "n_iterations": n_iterations,
+        "train_steps": int(train_steps),
+        "eval_steps": protocol.eval_steps,
+        "eval_episodes": protocol.eval_episodes,
+        "deterministic": protocol.deterministic,
+        "seed": int(seed),
+        "lineage_index": int(lineage_index),
+        "name": name,
+        "evaluate_pretrained": bool(evaluate_pretrained),
+        "true_eval_episodes": true_eval_episodes,
+    }
 
 
 def _check_iterations(n_iterations: Any) -> None:
@@ -123,14 +181,24 @@ def _open_lineage(
     lineage_index: int,
     name: str,
     tensorboard_log: str | os.PathLike | None,
+    restored: tuple[Path, Mapping[str, Any]] | None = None,
 ) -> tuple[Lineage, BudgetLedger]:
-    """A checked lineage of ``model`` planned as a live run of ``n_iterations`` plans it, and its own ledger."""
+    """A checked lineage of ``model`` planned as a live run of ``n_iterations`` plans it, and its own ledger.
+
+    :param restored: ``(folder, manifest)`` of a :meth:`Lineage.save`: the lineage is that saved state (a
+        model of ``model``'s class, device and offline data) rather than ``model``
+    """
     probe = make_checked_env(env_factory, "env")
     try:
         check_model(model, name, train_steps, probe)
     finally:
         probe.close()
-    lineage = Lineage(model, lineage_index, name, env_factory, eval_factory, protocol, seed)
+    if restored is None:
+        lineage = Lineage(model, lineage_index, name, env_factory, eval_factory, protocol, seed)
+    else:
+        lineage = Lineage.restore(restored[0], restored[1], type(model), lineage_index, env_factory, eval_factory,
+                                  protocol, seed, offline_data=offline_data_of(model), device=model.device)
+        model = lineage.model
     lineage.fine_tune_horizon = int(n_iterations) * int(train_steps)  # as a live run of N iterations plans it
     if tensorboard_log is not None:
         from stable_baselines3.common.logger import configure

@@ -49,8 +49,13 @@ def record_lineage_job(
         the candidate first, in this job (``record_bank(pipeline=True)``)
     :return: ``{"name", "index", "values": [v_0..v_N], ...}`` also written to ``out_path``; with ``pretrain``,
         also ``"pretrain_summary"`` (not written: the driver commits it as the pretraining stage does)
+
+    The lineage keeps a checkpoint after every iteration in ``<out_path without .json>.partial/``
+    (``record_lineage(checkpoint_dir=...)``): a job stopped midway resumes at its last finished iteration, with
+    the values an uninterrupted job gives; the folder is removed once the record is written.
     """
     from sb3_active.online.recording import record_lineage
+    from sb3_active.online.recording_checkpoint import clear_checkpoint
 
     pretrain_summary = None if pretrain is None else pretrain_candidate(**pretrain, progress=progress)
     data, train_env, eval_env = _job_data(config)
@@ -68,11 +73,18 @@ def record_lineage_job(
         tensorboard_log=tensorboard_log,
         callbacks=callbacks,
         true_eval_episodes=true_eval_episodes,
+        checkpoint_dir=checkpoint_path(out_path),
     )
     record = _record(candidate.name, index, seed, n_iterations, true_eval_episodes, time.perf_counter() - start,
                      result, dataset_sha256)
     write_json(Path(out_path), record)
+    clear_checkpoint(checkpoint_path(out_path))
     return record if pretrain_summary is None else {**record, "pretrain_summary": pretrain_summary}
+
+
+def checkpoint_path(out_path: str | os.PathLike[str]) -> Path:
+    """Where the job writing the lineage record ``out_path`` keeps its checkpoint (``lineage_<i>.partial``)."""
+    return Path(out_path).with_suffix(".partial")
 
 
 def record_stack_job(
@@ -207,6 +219,8 @@ def _record(
         "values": [float(x) for x in curve.values],
         "true_values": None if curve.true_values is None else [float(x) for x in curve.true_values],
         "dataset_sha256": dataset_sha256,
+        # a job resumed from its checkpoint: "seconds" is that last job's time only
+        **({} if getattr(curve, "resumed_at", None) is None else {"resumed_at_iteration": curve.resumed_at}),
     }
 
 
