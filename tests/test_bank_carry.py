@@ -50,6 +50,9 @@ def test_a_carried_lineage_is_kept_and_its_candidate_not_pretrained(recorded, ca
     first = CurveBank.load(bank_a / "bank.json")
     sha = first.metadata["dataset_sha256"]
     assert len(sha) == 64 and "mixed_datasets" not in first.metadata
+    # no absolute path of this machine in a run dir: the config as seen from the file that names it
+    assert first.metadata["config_file"] == "../../../../tiny.yml"
+    assert json.loads((bank_a.parent / "experiment.json").read_text())["config_file"] == "../../../tiny.yml"
     assert all(json.loads((bank_a / f"lineage_{i:03d}.json").read_text())["dataset_sha256"] == sha for i in (0, 1))
     capsys.readouterr()
 

@@ -42,6 +42,7 @@ __all__ = [
     "read_online_settings",
     "read_online_state",
     "read_run_json",
+    "relative_to_file",
     "run_paths",
     "write_json",
 ]
@@ -115,6 +116,14 @@ class RunPaths:
 def run_paths(config: ExperimentConfig, seed: int, root: str | os.PathLike[str] = "runs") -> RunPaths:
     """The run directory of experiment seed ``seed``: ``<root>/<config.name>/seed_<seed>``."""
     return RunPaths(Path(root) / config.name / f"seed_{int(seed)}")
+
+
+def relative_to_file(path: str | os.PathLike[str] | None, holder: Path) -> str | None:
+    """``path`` as a file of a run dir records it: relative to the folder of ``holder`` (the file that records
+    it), POSIX style, so that a run dir names no absolute path of the machine it was made on."""
+    if path is None:
+        return None
+    return Path(os.path.relpath(os.path.abspath(path), os.path.abspath(holder.parent))).as_posix()
 
 
 def write_json(path: Path, obj: Any) -> Path:
@@ -263,7 +272,7 @@ def prepare_run_dir(config: ExperimentConfig, paths: RunPaths, seed: int, data: 
 
     record = {
         "version": 1,
-        "config_file": config.path,
+        "config_file": relative_to_file(config.path, paths.experiment_file),
         "experiment": config.name,
         "seed": int(seed),
         "pretrain_fingerprint": config.fingerprint(PRETRAIN_KEYS),

@@ -49,7 +49,7 @@ def write_report(run_dir: str | os.PathLike[str], print_table: bool = True) -> P
     lines = [
         f"# {run.experiment['experiment']} — seed {run.experiment['seed']}",
         "",
-        f"- config: `{run.experiment['config_file']}`; env `{cfg['env_id']}`, dataset `{cfg['dataset']['id']}`",
+        f"- config: `{run.experiment['config_file']}`{_from_here(run.experiment['config_file'])}; env `{cfg['env_id']}`, dataset `{cfg['dataset']['id']}`",
         f"- {len(run.names)} candidates; rule `{cfg['rule']}` {cfg['rule_kwargs'] or ''}",
         (f"- budget {cfg['budget']} transitions = {n_iter} iterations of {cfg['train_steps']} train + "
         f"{cfg['eval_steps']} eval; spent {spent} in {first}{len(tuned)} iterations, {switches} switches"),
@@ -136,3 +136,8 @@ def write_experiment_summary(experiment_dir: str | os.PathLike[str], print_table
     if print_table:
         rich_table(f"{root.name}: returned policy per seed (mean {values.mean():.3f} ± {values.std():.3f})", table)
     return path
+
+
+def _from_here(config_file: str | None) -> str:
+    """How to read a relative ``config_file`` of ``experiment.json`` (recorded relative to the seed folder)."""
+    return " (from the seed folder)" if config_file and not os.path.isabs(config_file) else ""

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_active.experiments.config import CandidateSpec, ExperimentConfig, algorithm_registry, build_callbacks
-from sb3_active.experiments.layout import RunPaths, write_json
+from sb3_active.experiments.layout import RunPaths, relative_to_file, write_json
 from sb3_active.experiments.parallel import Job
 from sb3_active.experiments.stages.dataset import dataset_ref, load_job_data
 from sb3_active.experiments.stages.jobs import run_stage_jobs
@@ -75,6 +75,8 @@ def record_lineage_job(
         true_eval_episodes=true_eval_episodes,
         checkpoint_dir=checkpoint_path(out_path),
     )
+    if progress is not None and result.resumed_at:  # the iterations a stopped job had done, not reported by this one
+        progress(result.resumed_at * int(config["train_steps"]))
     record = _record(candidate.name, index, seed, n_iterations, true_eval_episodes, time.perf_counter() - start,
                      result, dataset_sha256)
     write_json(Path(out_path), record)
@@ -483,7 +485,7 @@ def record_bank(
         seeds=[int(seed)] * len(config.candidates),
         metadata={
             "experiment": config.name,
-            "config_file": config.path,
+            "config_file": relative_to_file(config.path, paths.bank_file),
             "seed": int(seed),
             "dataset_sha256": dataset_sha,
             # lineages carried in from another run dir whose dataset differs (allow_other_datasets): which
