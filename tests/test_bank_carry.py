@@ -181,12 +181,14 @@ def test_a_lineage_stopped_midway_resumes_at_its_last_finished_iteration(recorde
     assert main(bank_args(config, "a", "--pipeline")) != 0  # the job's failure, reported
     assert "job 'pretrain + record iql' failed" in capsys.readouterr().err
     partial = bank_a / "lineage_001.partial"
-    assert json.loads((partial / "progress.json").read_text())["iteration"] == 2
+    progress = json.loads((partial / "progress.json").read_text())
+    assert progress["iteration"] == 2
     assert not (bank_a / "lineage_001.json").exists()
 
     monkeypatch.setattr(Lineage, "fine_tune", fine_tune)
     assert main(bank_args(config, "a", "--pipeline")) == 0
     record = json.loads((bank_a / "lineage_001.json").read_text())
     assert record["resumed_at_iteration"] == 2 and not partial.exists()
+    assert record["seconds"] > progress["seconds"] > 0  # the stopped job's finished iterations counted
     assert "resumed_at_iteration" not in json.loads((bank_a / "lineage_000.json").read_text())
     np.testing.assert_array_equal(CurveBank.load(bank_a / "bank.json").values, first.values)

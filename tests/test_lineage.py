@@ -157,12 +157,13 @@ def test_record_lineage_resumes_from_its_checkpoint_bit_for_bit(tmp_path):
         record_lineage(tiny_sac(), "Pendulum-v1", checkpoint_dir=folder, callbacks=[StopDuringIteration(3)],
                        **settings)
     progress = json.loads((folder / "progress.json").read_text())
-    assert progress["iteration"] == 2 and len(progress["values"]) == 3
+    assert progress["iteration"] == 2 and len(progress["values"]) == 3 and progress["seconds"] > 0
     assert sorted(p.name for p in folder.glob("model_it*")) == ["model_it2.zip"]  # older models removed
     assert sorted(p.name for p in folder.glob("buffer_it*")) == [f"buffer_it{k}.npz" for k in range(3)]
 
     resumed = record_lineage(tiny_sac(), "Pendulum-v1", checkpoint_dir=folder, **settings)
     assert resumed.resumed_at == 2 and whole.resumed_at is None
+    assert resumed.resumed_seconds == progress["seconds"] and whole.resumed_seconds == 0.0
     np.testing.assert_array_equal(resumed.values, whole.values)
     np.testing.assert_array_equal(resumed.true_values, whole.true_values)
     assert (resumed.train_transitions, resumed.eval_transitions) == (whole.train_transitions, whole.eval_transitions)

@@ -9,6 +9,7 @@ code, seeds and evaluation protocol as the live ``ActiveSelectionManager``, so t
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +45,7 @@ class LineageCurve:
     :param train_transitions: training transitions taken
     :param eval_transitions: evaluation transitions taken (including π⁰'s)
     :param resumed_at: the iteration whose checkpoint the recording resumed from (``None``: recorded in one go)
+    :param resumed_seconds: wall seconds the processes before the resume spent on iterations ``0 .. resumed_at``
     """
 
     name: str
@@ -53,6 +55,7 @@ class LineageCurve:
     eval_transitions: int = 0
     config: dict[str, Any] = field(default_factory=dict)
     resumed_at: int | None = None
+    resumed_seconds: float = 0.0
 
     def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
         return self.values if dtype is None else self.values.astype(dtype)
@@ -100,6 +103,7 @@ def record_lineage(
     :return: a :class:`LineageCurve`
     """
     _check_iterations(n_iterations)
+    started = time.perf_counter()
     n = int(n_iterations)
     name = name if name is not None else f"{lineage_index}_{type(model).__name__.lower()}"
     env_factory, eval_factory = resolve_env_factories(env, eval_env, fixed_reset_seed, [model])
@@ -120,17 +124,20 @@ def record_lineage(
         values, true_values = restored_arrays(saved, n, bool(true_eval_episodes))
         ledger = BudgetLedger.from_dict(saved["ledger"])
         first = int(saved["iteration"]) + 1
+    before = 0.0 if saved is None else float(saved.get("seconds", 0.0))
     try:
         for j in range(first, n + 1):
             if j > 0:
                 lineage.fine_tune(train_steps, ledger, callbacks)
             _evaluate_into(lineage, ledger, j, values, true_values, evaluate_pretrained, true_eval_episodes)
             if checkpoint is not None:
-                checkpoint.commit(j, lineage.save(checkpoint.folder), values, true_values, ledger)
+                checkpoint.commit(j, lineage.save(checkpoint.folder), values, true_values, ledger,
+                                  before + time.perf_counter() - started)
     finally:
         lineage.close()
     curve = _curve(name, values, true_values, ledger, lineage.model, seed, lineage_index)
     curve.resumed_at = None if saved is None else first - 1
+    curve.resumed_seconds = before
     return curve
 
 

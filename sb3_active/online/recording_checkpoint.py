@@ -86,10 +86,15 @@ class RecordingCheckpoint:
         values: np.ndarray,
         true_values: np.ndarray | None,
         ledger: BudgetLedger,
+        seconds: float,
     ) -> None:
         """Make the state :meth:`Lineage.save` just wrote for ``iteration`` the one a resume starts from,
-        then remove the model and RNG files of the iterations before it (their buffer rows stay)."""
+        then remove the model and RNG files of the iterations before it (their buffer rows stay).
+
+        :param seconds: wall time the recording has spent on iterations ``0 .. iteration``, over every process
+        """
         atomic_write_json(self.progress_path, {
+            "seconds": float(seconds),
             "fingerprint": self.fingerprint,
             "iteration": int(iteration),
             "lineage": dict(lineage_manifest),

@@ -77,8 +77,9 @@ def record_lineage_job(
     )
     if progress is not None and result.resumed_at:  # the iterations a stopped job had done, not reported by this one
         progress(result.resumed_at * int(config["train_steps"]))
-    record = _record(candidate.name, index, seed, n_iterations, true_eval_episodes, time.perf_counter() - start,
-                     result, dataset_sha256)
+    # a resumed lineage's time includes what the stopped jobs spent on the iterations its checkpoint kept
+    record = _record(candidate.name, index, seed, n_iterations, true_eval_episodes,
+                     time.perf_counter() - start + result.resumed_seconds, result, dataset_sha256)
     write_json(Path(out_path), record)
     clear_checkpoint(checkpoint_path(out_path))
     return record if pretrain_summary is None else {**record, "pretrain_summary": pretrain_summary}
@@ -221,7 +222,7 @@ def _record(
         "values": [float(x) for x in curve.values],
         "true_values": None if curve.true_values is None else [float(x) for x in curve.true_values],
         "dataset_sha256": dataset_sha256,
-        # a job resumed from its checkpoint: "seconds" is that last job's time only
+        # a job resumed from its checkpoint ("seconds": its time and the finished iterations' of the jobs before)
         **({} if getattr(curve, "resumed_at", None) is None else {"resumed_at_iteration": curve.resumed_at}),
     }
 
