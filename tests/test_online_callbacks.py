@@ -111,10 +111,10 @@ def test_lin_schedule_runs_once_over_pretraining_and_fine_tuning(tmp_path):
     model = sac(learning_rate=lambda p: LR * p)  # what the zoo's lin_1e-3 is
     data = pendulum_data()  # the buffer views it by weak reference: keep it alive
     pretrain(model, data, pretrain_steps, log_interval=20, schedule_steps=life)
-    # a stock SAC pretrains in train() chunks of log_interval steps: the last one ran at progress
-    # 1 - (P - 20) / L, the first part of the lineage's schedule, not its end
+    # a stock SAC with a schedule pretrains one train() call per gradient step: the last one ran at progress
+    # 1 - (P - 1) / L, the first part of the lineage's schedule, not its end
     assert model.actor.optimizer.param_groups[0]["lr"] == pytest.approx(
-        LR * (1 - (pretrain_steps - 20) / life)
+        LR * (1 - (pretrain_steps - 1) / life)
     )
     rates = LearningRates()
     run = selector([model], tmp_path, callbacks=[rates])

@@ -428,8 +428,12 @@ def pretrain(
     sb3-contrib off-policy model (SAC, TD3, TQC, CrossQ, ...) gets the data attached
     to its replay buffer by reference and is trained by its own ``train`` for
     ``gradient_steps`` steps (plain off-policy training on the offline data); its
-    learning-rate schedules move with the pretraining progress, updated at each of its
-    ``train`` calls (every step with a callback, else every ``min(log_interval, 100)`` steps).
+    learning-rate schedules move with the pretraining progress, updated before every gradient
+    step (as ``learn()`` with ``train_freq=1`` updates them). A model without a schedule (and with
+    ``target_update_interval=1``) trains in ``train`` calls of up to 100 steps, which give the same numbers;
+    with a callback, a schedule or another ``target_update_interval``, one call per step (SB3 counts that
+    interval within a call, so its target then follows every step, as in its own ``learn(train_freq=1)``).
+    The numbers never depend on whether a callback or progress bar is given.
 
     :param schedule_steps: the steps a schedule spans (default ``gradient_steps``); for a lineage of the
         online stage, its whole life ``gradient_steps + N · train_steps`` (see ``OfflineAlgorithm.pretrain``)
@@ -455,7 +459,12 @@ def pretrain(
     model.replay_buffer.set_sampling("union")
     _configure_pretrain_logger(model, f"{type(model).__name__}_pretrain")
     cb = _init_pretrain_callback(model, callback)
-    chunk = 1 if cb is not None else min(log_interval, 100)
+    # SB3's train() moves the learning rate once per call, and SAC-style models count target_update_interval
+    # within a call: one call per gradient step wherever the call's length could change the numbers (a schedule,
+    # an interval), so that they never depend on a callback, a progress bar or a checkpoint's chunking
+    per_step = cb is not None or callable(getattr(model, "learning_rate", None)) or \
+        getattr(model, "target_update_interval", 1) != 1
+    chunk = 1 if per_step else min(log_interval, 100)
     online_progress = model._current_progress_remaining
     pbar = _progress_bar(gradient_steps) if progress_bar else None
     done = 0

@@ -15,6 +15,7 @@ from sb3_active.experiments.parallel import Job
 from sb3_active.experiments.stages.dataset import dataset_ref, load_job_data
 from sb3_active.experiments.stages.jobs import run_stage_jobs
 from sb3_active.experiments.stages.online import online_plan
+from sb3_active.experiments.stages.pretrain_checkpoint import CHECKPOINT_EVERY
 from sb3_active.experiments.stages.progress import progress_callback, say
 
 __all__ = [
@@ -39,6 +40,7 @@ def pretrain_candidate(
     progress: Callable[[int], None] | None = None,
     fine_tune_horizon: int = 0,
     env_wrappers: Any = (),
+    checkpoint_every: int = CHECKPOINT_EVERY,
 ) -> dict[str, Any]:
     """Job: build candidate ``spec`` on the dataset's env, pretrain it offline, save it atomically.
 
@@ -51,9 +53,14 @@ def pretrain_candidate(
         lineage: a learning-rate schedule (``lin_...``) then spans the lineage's whole life, pretraining
         steps + this (``sb3_active.callbacks.schedule``), and the online stage continues it
     :param env_wrappers: the experiment's env wrappers (``ExperimentConfig.to_dict()["env_wrappers"]``)
-    :return: summary ``{"name", "algo", "seed", "pretrain_steps", "seconds", "model_path"}``
+    :param checkpoint_every: gradient steps between two checkpoints in ``<model dir>/pretrain.partial/``
+        (``sb3_active.experiments.stages.pretrain_checkpoint``): a job stopped midway resumes at its last one,
+        to the same weights bit for bit; the folder is removed once the model is saved
+    :return: summary ``{"name", "algo", "seed", "pretrain_steps", "seconds", "model_path"}`` (and
+        ``"resumed_at_step"`` when it resumed; ``"seconds"`` then include the steps the stopped jobs finished)
     """
-    from sb3_active.offline import pretrain
+    from sb3_active.experiments.stages.pretrain_checkpoint import pretrain_checkpoint_dir, pretrain_resumable
+    from sb3_active.online.recording_checkpoint import clear_checkpoint
     from sb3_active.storage import atomic_write
 
     candidate = CandidateSpec.from_dict(spec)
@@ -64,13 +71,19 @@ def pretrain_candidate(
     callback = progress_callback(progress, candidate.pretrain_steps)
     scheduled = any(callable(getattr(model, key, None)) for key in _LEARNING_RATE_KEYS)
     schedule_steps = candidate.pretrain_steps + int(fine_tune_horizon) if scheduled else None
-    pretrain(model, data, candidate.pretrain_steps, callback=callback, progress_bar=False,
-             schedule_steps=schedule_steps)
-    seconds = time.perf_counter() - start
+    folder = pretrain_checkpoint_dir(model_path)
+    model, resumed = pretrain_resumable(
+        model, data, candidate.pretrain_steps, folder, every=checkpoint_every, callback=callback,
+        schedule_steps=schedule_steps, fingerprint={"spec": candidate.to_dict(), "seed": int(seed)},
+    )
+    if progress is not None and resumed.steps:  # the steps the stopped jobs did, not reported by this one
+        progress(resumed.steps)
+    seconds = time.perf_counter() - start + resumed.seconds
     # saved without its absolute tensorboard_log (SB3 keeps it in the zip): the online stage and the curve
     # bank point each model's logger at the run dir's own tb/ folder, wherever the run dir is then
     model.tensorboard_log = None
     path = atomic_write(model_path, model.save)
+    clear_checkpoint(folder)
     env.close()
     return {
         "name": candidate.name,
@@ -79,6 +92,7 @@ def pretrain_candidate(
         "pretrain_steps": candidate.pretrain_steps,
         "seconds": seconds,
         "model_path": str(path),
+        **({"resumed_at_step": resumed.steps} if resumed.steps else {}),
     }
 
 
