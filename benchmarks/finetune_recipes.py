@@ -17,7 +17,8 @@ Resumable: one JSON per algorithm x seed (x recipe, x nets other than 2 x 64) in
 ``benchmarks/results/finetune_recipes/``, written after pretraining and after every
 evaluation (``"finished": false`` until the end); finished ones with the same settings are
 skipped, and an unfinished one restarts from its pretrained model when
-``benchmarks/work/finetune_recipes/`` still holds it (fine-tuning starts over). After every
+``benchmarks/work/finetune_recipes/`` still holds it (fine-tuning starts over); a pretraining
+stopped midway goes on from its last 5,000-step checkpoint there, to the same weights. After every
 run the summary ``benchmarks/results/finetune_recipes.{json,md,png}`` is rebuilt from all
 run files (``--table-only``: just rebuild it).
 
@@ -149,12 +150,22 @@ def run_one(algo: str, args: argparse.Namespace, path: Path, command: str) -> di
         record["pretrain_seconds"] = old["pretrain_seconds"]
         print(f"[{algo}] pretrained model reloaded from {saved.relative_to(ROOT)}", flush=True)
     else:
+        from sb3_active.experiments.stages.pretrain_checkpoint import pretrain_resumable
+        from sb3_active.online.recording_checkpoint import clear_checkpoint
+
         model = cls("MlpPolicy", env, **model_kwargs(algo, args))
         start = time.perf_counter()
-        model.pretrain(data, args.pretrain_steps, log_interval=max(args.pretrain_steps, 1))
-        record["pretrain_seconds"] = time.perf_counter() - start
+        # a checkpoint every 5,000 steps: a long pretraining (100 K steps at 3 x 256) resumes where it stopped
+        partial = saved.with_name(saved.stem + ".partial")
+        model, resumed = pretrain_resumable(model, data, args.pretrain_steps, partial,
+                                            fingerprint=settings(args, algo))
+        record["pretrain_seconds"] = time.perf_counter() - start + resumed.seconds
+        if resumed.steps:
+            record["pretrain_resumed_at_step"] = resumed.steps
+            print(f"[{algo}] pretraining resumed at step {resumed.steps}", flush=True)
         saved.parent.mkdir(parents=True, exist_ok=True)
         model.save(saved)
+        clear_checkpoint(partial)
     if hasattr(model, "fine_tune_horizon"):
         model.fine_tune_horizon = args.online_steps  # the planned online budget, as a lineage sets it
     record["model_settings"] = model_settings(model)
