@@ -480,10 +480,106 @@ def stage_carry(spec: DatasetSpec, args: argparse.Namespace, work: Path, results
             if info.parent.name in carried:
                 (dest / "candidates" / info.parent.name).mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(info, dest / "candidates" / info.parent.name / "candidate.json")
-        manifest = carry_manifest(work, spec.name, seed, [p.name for p in records], behavior)
+        in_flight = carry_in_flight(bank_dir.parent, dest / IN_FLIGHT, carried)
+        manifest = {**carry_manifest(work, spec.name, seed, [p.name for p in records], behavior),
+                    "in_flight": in_flight}
         (dest / "carry.json").write_text(json.dumps(manifest, indent=1) + "\n")
+        n_flight = len(in_flight["pretraining"]) + len(in_flight["lineages"]) + len(in_flight["pretrained"])
         say(f"bank {spec.name} seed {seed}: {len(records)} lineage(s)"
-            + (" and the behaviour policy" if behavior is not None else "") + f" carried in {from_root(dest)}")
+            + (" and the behaviour policy" if behavior is not None else "")
+            + (f" and {n_flight} in-flight checkpoint(s)" if n_flight else "") + f" carried in {from_root(dest)}")
+
+
+IN_FLIGHT = "in_flight"  # CARRY/<bank>/in_flight/: the checkpoints of the jobs a session's end would cut
+
+
+def copy_live_checkpoint(src: Path, dest: Path, tries: int = 10) -> dict[str, Any] | None:
+    """Copy checkpoint folder ``src`` (a ``pretrain.partial`` or ``lineage_<i>.partial``) to ``dest`` while its job
+    may still be writing it: the copy is kept once ``progress.json``, the commit point, reads the same before and
+    after it (files its job wrote meanwhile are uncommitted, and ignored on resume; one it removed makes the copy
+    try again). Returns the committed progress, or ``None`` when the folder is gone (its job finished)."""
+    tmp = dest.with_name(dest.name + ".copying")
+    for _ in range(tries):
+        try:
+            before = (src / "progress.json").read_bytes()
+        except FileNotFoundError:
+            return None
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            shutil.copytree(src, tmp)
+        except (FileNotFoundError, shutil.Error):
+            time.sleep(0.5)
+            continue
+        try:
+            after = (src / "progress.json").read_bytes()
+        except FileNotFoundError:
+            shutil.rmtree(tmp, ignore_errors=True)
+            return None
+        if after == before:
+            (tmp / "progress.json").write_bytes(before)
+            shutil.rmtree(dest, ignore_errors=True)
+            tmp.rename(dest)
+            return json.loads(before)
+    shutil.rmtree(tmp, ignore_errors=True)
+    raise RuntimeError(f"{src} changed during each of {tries} copies: run --stages carry again")
+
+
+def carry_in_flight(seed_dir: Path, dest: Path, recorded: set[str]) -> dict[str, Any]:
+    """Copy into ``dest`` (``CARRY/<bank>/in_flight/``) what the unfinished lineages of the bank in ``seed_dir`` have
+    done so far: a candidate's pretraining checkpoint (``pretrain.partial``: the last 5,000-step one, or the finished
+    pretraining a ``--pipeline`` job keeps while it records), a pretrained candidate (``model.zip`` and its
+    ``candidate.json``), a lineage's checkpoint (``bank/lineage_<i>.partial``: its last finished iteration). Old
+    in-flight state is replaced. Returns the manifest's ``in_flight`` entry."""
+    shutil.rmtree(dest, ignore_errors=True)
+    kept: dict[str, Any] = {"pretraining": {}, "pretrained": [], "lineages": {}}
+    for folder in sorted((seed_dir / "candidates").glob("*")):
+        if folder.name in recorded or not folder.is_dir():
+            continue
+        target = dest / "candidates" / folder.name
+        if (folder / "model.zip").is_file() and (folder / "candidate.json").is_file():
+            target.mkdir(parents=True, exist_ok=True)
+            for file in ("model.zip", "candidate.json"):
+                shutil.copyfile(folder / file, target / file)
+            kept["pretrained"].append(folder.name)
+        elif (folder / "pretrain.partial").is_dir():
+            target.mkdir(parents=True, exist_ok=True)
+            progress = copy_live_checkpoint(folder / "pretrain.partial", target / "pretrain.partial")
+            if progress is not None:
+                kept["pretraining"][folder.name] = progress["steps"]
+    for folder in sorted((seed_dir / "bank").glob("lineage_*.partial")):
+        if (folder.with_suffix(".json")).exists():
+            continue
+        progress = copy_live_checkpoint(folder, dest / "bank" / folder.name)
+        if progress is not None:
+            kept["lineages"][folder.name] = progress["iteration"]
+    for what, items in (("pretraining", kept["pretraining"]), ("lineages", kept["lineages"])):
+        for name, step in items.items():
+            say(f"  in flight: {what} {name} at {'step' if what == 'pretraining' else 'iteration'} {step}")
+    if not any(kept.values()):
+        shutil.rmtree(dest, ignore_errors=True)
+    return kept
+
+
+def restore_in_flight(src: Path, seed_dir: Path) -> list[str]:
+    """Put carried in-flight checkpoints (:func:`carry_in_flight`) into ``seed_dir`` where this work dir lacks both
+    them and what they lead to (a lineage's record, a pretrained candidate): the bank's jobs then resume from them.
+    Returns what was restored."""
+    restored = []
+    for folder in sorted(src.glob("candidates/*")):
+        target = seed_dir / "candidates" / folder.name
+        if (target / "candidate.json").exists() or (target / "pretrain.partial").exists():
+            continue
+        target.mkdir(parents=True, exist_ok=True)
+        for item in folder.iterdir():
+            (shutil.copytree if item.is_dir() else shutil.copyfile)(item, target / item.name)
+        restored.append(f"candidate {folder.name}")
+    for folder in sorted(src.glob("bank/lineage_*.partial")):
+        target = seed_dir / "bank" / folder.name
+        if target.exists() or target.with_suffix(".json").exists():
+            continue
+        shutil.copytree(folder, target)
+        restored.append(folder.name)
+    return restored
 
 
 def restore_carry(carry: Path, name: str, seed: int, work: Path) -> bool:
@@ -510,9 +606,11 @@ def restore_carry(carry: Path, name: str, seed: int, work: Path) -> bool:
     behavior, target = src / "behavior_policy.zip", work / "runs" / name / "behavior_policy.zip"
     if behavior.is_file() and not target.exists():
         shutil.copyfile(behavior, target)
+    in_flight = restore_in_flight(src / IN_FLIGHT, bank_dir.parent)
     say(f"bank {name} seed {seed}: {restored} carried lineage record(s) restored from {from_root(src)}"
-        + (" and its behaviour policy" if behavior.is_file() else ""))
-    return bool(records)
+        + (" and its behaviour policy" if behavior.is_file() else "")
+        + (f"; in-flight checkpoints restored: {', '.join(in_flight)}" if in_flight else ""))
+    return bool(records) or bool(in_flight)
 
 
 def stage_banks(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, work: Path, results: Path) -> None:

@@ -160,9 +160,10 @@ class Stop(Exception):
 
 
 def test_a_lineage_stopped_midway_resumes_at_its_last_finished_iteration(recorded, monkeypatch, capsys):
-    """A --pipeline job killed inside lineage 1's third iteration leaves a checkpoint of its second (and its
-    pretraining uncommitted); the next run pretrains the candidate again, to the same weights, resumes the lineage
-    at the checkpoint (the record says so), removes it, and the bank equals the one recorded in one go."""
+    """A --pipeline job killed inside lineage 1's third iteration leaves a checkpoint of its second, and its finished
+    pretraining's checkpoint (uncommitted: no candidate.json); the next run takes the pretrained model from there
+    (no gradient step: the same weights), resumes the lineage at its checkpoint (the record says so), removes both,
+    and the bank equals the one recorded in one go."""
     from sb3_active.online.lineage import Lineage
 
     config, bank_a = recorded
@@ -184,11 +185,16 @@ def test_a_lineage_stopped_midway_resumes_at_its_last_finished_iteration(recorde
     progress = json.loads((partial / "progress.json").read_text())
     assert progress["iteration"] == 2
     assert not (bank_a / "lineage_001.json").exists()
+    pretrained = bank_a.parent / "candidates" / "iql"
+    assert json.loads((pretrained / "pretrain.partial" / "progress.json").read_text())["steps"] == 20
+    assert not (pretrained / "candidate.json").exists()
 
     monkeypatch.setattr(Lineage, "fine_tune", fine_tune)
     assert main(bank_args(config, "a", "--pipeline")) == 0
     record = json.loads((bank_a / "lineage_001.json").read_text())
     assert record["resumed_at_iteration"] == 2 and not partial.exists()
+    summary = json.loads((pretrained / "candidate.json").read_text())["summary"]
+    assert summary["resumed_at_step"] == 20 and not (pretrained / "pretrain.partial").exists()
     assert record["seconds"] > progress["seconds"] > 0  # the stopped job's finished iterations counted
     assert "resumed_at_iteration" not in json.loads((bank_a / "lineage_000.json").read_text())
     np.testing.assert_array_equal(CurveBank.load(bank_a / "bank.json").values, first.values)

@@ -247,3 +247,72 @@ def test_an_unfinished_bank_is_carried_to_another_work_dir(tmp_path, monkeypatch
     assert ("its lineages come from 2 datasets** (carried across machines; dataset SHA-256 prefix: lineages) "
             f"000000000000: 0, 1, {sha[:12]}: 2, 3.") in (results / "mini_suite.md").read_text()
     assert not (tmp_path / "w3" / "runs" / "tiny" / "seed_0" / "online").exists()
+
+
+class Stop(Exception):
+    """A kill, as far as the job can tell."""
+
+
+@pytest.mark.timeout(600)
+def test_the_jobs_in_flight_are_carried_and_resumed_in_another_work_dir(tmp_path, monkeypatch, capsys):
+    """A session ends while a --pipeline job records lineage 2 (its pretraining finished, its third iteration cut)
+    and while candidate 3 is pretrained but not recorded: --stages carry keeps their checkpoints (in_flight/), a
+    new work dir restores them, pretrains nothing and resumes lineage 2 at its checkpoint, and the bank equals the
+    one recorded in one go."""
+    from sb3_active.experiments.cli import main as cli
+    from sb3_active.online.lineage import Lineage
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.setenv("SB3_ACTIVE_CACHE", str(tmp_path / "cache"))
+    driver = _driver()
+    small = ["--datasets", "tiny=InvertedPendulum-v5:test/mini-suite/flight-v0:600", "--algos", "iql", "--pretrain-steps",
+             "20", "--n-iterations", "4", "--train-steps", "20", "--eval-steps", "30", "--net-arch", "8,8",
+             "--workers", "0"]
+    results, carry = tmp_path / "results", tmp_path / "carry"
+    first = [*small, "--work", str(tmp_path / "w1"), "--results", str(results), "--carry", str(carry)]
+    driver.main([*first, "--stages", "banks"])
+    full = json.loads((results / "mini_suite_bank_tiny_seed0.json").read_text())
+    seed_dir = tmp_path / "w1" / "runs" / "tiny" / "seed_0"
+    names = [json.loads((seed_dir / "bank" / f"lineage_{i:03d}.json").read_text())["name"] for i in range(4)]
+    for rec in ("bank.json", "lineage_002.json", "lineage_003.json"):
+        (seed_dir / "bank" / rec).unlink()
+    (results / "mini_suite_bank_tiny_seed0.json").unlink()
+    shutil.rmtree(seed_dir / "candidates" / names[2])  # candidate 3 stays pretrained, its lineage unrecorded
+    fine_tune = Lineage.fine_tune
+
+    def stopping(self, *args, **kwargs):
+        if self.iteration == 2:
+            raise Stop
+        return fine_tune(self, *args, **kwargs)
+
+    monkeypatch.setattr(Lineage, "fine_tune", stopping)
+    config = tmp_path / "w1" / "configs" / "tiny.yml"
+    assert cli(["bank", str(config), "--run-dir", str(tmp_path / "w1" / "runs"), "--seed", "0", "--pipeline",
+                "--workers", "0", "--no-progress", "--lineages", "2"]) != 0
+    monkeypatch.setattr(Lineage, "fine_tune", fine_tune)
+    assert (seed_dir / "bank" / "lineage_002.partial" / "progress.json").is_file()
+
+    capsys.readouterr()
+    driver.main([*first, "--stages", "carry"])
+    assert "in flight: lineages lineage_002.partial at iteration 2" in capsys.readouterr().out
+    kept = carry / "tiny_seed0"
+    manifest = json.loads((kept / "carry.json").read_text())
+    assert manifest["in_flight"] == {"pretraining": {names[2]: 20}, "pretrained": [names[3]],
+                                     "lineages": {"lineage_002.partial": 2}}
+    assert (kept / "in_flight" / "candidates" / names[3] / "model.zip").is_file()
+
+    second = [*small, "--work", str(tmp_path / "w2"), "--results", str(results), "--carry", str(carry)]
+    driver.main([*second, "--stages", "banks"])
+    assert "in-flight checkpoints restored: candidate " in capsys.readouterr().out
+    seed_two = tmp_path / "w2" / "runs" / "tiny" / "seed_0"
+    record = json.loads((seed_two / "bank" / "lineage_002.json").read_text())
+    assert record["resumed_at_iteration"] == 2
+    assert json.loads((seed_two / "candidates" / names[2] / "candidate.json").read_text())["summary"][
+        "resumed_at_step"] == 20  # the finished pretraining taken from its checkpoint: no gradient step
+    assert ((seed_two / "candidates" / names[3] / "candidate.json").read_bytes()
+            == (seed_dir / "candidates" / names[3] / "candidate.json").read_bytes())  # not pretrained again
+    assert not list(seed_two.glob("**/*.partial"))
+    bank = json.loads((results / "mini_suite_bank_tiny_seed0.json").read_text())
+    assert bank["values"] == full["values"]
+    driver.main([*second, "--stages", "carry"])
+    assert not kept.exists()

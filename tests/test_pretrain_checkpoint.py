@@ -104,6 +104,12 @@ def test_a_stopped_pretraining_resumes_to_the_uninterrupted_weights(name, data, 
                                        schedule_steps=2 * STEPS)
     assert info.steps == 40 and info.seconds == progress["seconds"] > 0
     assert_same(resumed, whole)
+    # the last step is committed too: run again, the finished pretraining is returned with no gradient step
+    assert json.loads((folder / "progress.json").read_text())["steps"] == STEPS
+    again, info = pretrain_resumable(build(), data, STEPS, folder, fingerprint={"case": name}, every=20,
+                                     schedule_steps=2 * STEPS, callback=StopAt(1))
+    assert info.steps == STEPS
+    assert_same(again, whole)
 
 
 def test_a_checkpoint_of_another_start_is_discarded(data, tmp_path) -> None:
@@ -149,6 +155,17 @@ def test_a_pretraining_job_stopped_midway_resumes_and_saves_the_same_model(tiny_
         for (k, a), (_, b) in zip(models[0].policy.state_dict().items(), other.policy.state_dict().items()):
             assert th.equal(a, b), k
     assert np.isfinite(resumed["seconds"]) and resumed["seconds"] > 0
+    # keep_checkpoint (a bank job that records next): the finished pretraining stays; a rerun takes no step
+    kept = job("kept", checkpoint_every=10, keep_checkpoint=True)
+    folder = pretrain_checkpoint_dir(tmp_path / "kept" / "model.zip")
+    assert "resumed_at_step" not in kept and json.loads((folder / "progress.json").read_text())["steps"] == 30
+    (tmp_path / "kept" / "model.zip").unlink()
+    reported: list[int] = []
+    again = job("kept", checkpoint_every=10, progress=reported.append)
+    assert again["resumed_at_step"] == 30 and reported == [30] and not folder.exists()  # no step of its own
+    for (k, a), (_, b) in zip(models[0].policy.state_dict().items(),
+                              cls.load(tmp_path / "kept" / "model.zip", device="cpu").policy.state_dict().items()):
+        assert th.equal(a, b), k
 
 
 @pytest.mark.parametrize("kwargs", [{"learning_rate": schedule}, {"target_update_interval": 2}, {}])

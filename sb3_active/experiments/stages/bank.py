@@ -23,7 +23,9 @@ from sb3_active.experiments.stages.pretrain import (
     pretrain_job_kwargs,
     pretrained_summary,
 )
+from sb3_active.experiments.stages.pretrain_checkpoint import pretrain_checkpoint_dir
 from sb3_active.experiments.stages.progress import progress_callback, say
+from sb3_active.online.recording_checkpoint import clear_checkpoint
 
 __all__ = ["ENGINES", "record_bank", "record_lineage_job", "record_stack_job", "recorded_lineage", "recorded_lineages",
            "stack_groups"]
@@ -55,9 +57,11 @@ def record_lineage_job(
     the values an uninterrupted job gives; the folder is removed once the record is written.
     """
     from sb3_active.online.recording import record_lineage
-    from sb3_active.online.recording_checkpoint import clear_checkpoint
 
-    pretrain_summary = None if pretrain is None else pretrain_candidate(**pretrain, progress=progress)
+    # the finished pretraining's checkpoint stays until the record is written: a job stopped while recording
+    # takes its pretrained model from there when run again, instead of pretraining once more
+    pretrain_summary = None if pretrain is None else pretrain_candidate(**pretrain, progress=progress,
+                                                                        keep_checkpoint=True)
     data, train_env, eval_env = _job_data(config)
     candidate, model, callbacks = _job_lineage(spec, index, model_path, config, data, n_iterations, progress)
     start = time.perf_counter()
@@ -82,6 +86,8 @@ def record_lineage_job(
                      time.perf_counter() - start + result.resumed_seconds, result, dataset_sha256)
     write_json(Path(out_path), record)
     clear_checkpoint(checkpoint_path(out_path))
+    if pretrain is not None:
+        clear_checkpoint(pretrain_checkpoint_dir(pretrain["model_path"]))
     return record if pretrain_summary is None else {**record, "pretrain_summary": pretrain_summary}
 
 
@@ -117,7 +123,8 @@ def record_stack_job(
     from sb3_active.online.recording import record_lineages
 
     pretrains = pretrains or [None] * len(specs)
-    summaries = [None if p is None else pretrain_candidate(**p, progress=progress) for p in pretrains]
+    summaries = [None if p is None else pretrain_candidate(**p, progress=progress, keep_checkpoint=True)
+                 for p in pretrains]
     data, train_env, eval_env = _job_data(config)
     loaded = [_job_lineage(spec, index, path, config, data, n_iterations, progress)
               for spec, index, path in zip(specs, indices, model_paths, strict=True)]
@@ -157,6 +164,8 @@ def record_stack_job(
         if why is None:
             record.update(engine="stacked", stack=names)
         write_json(Path(out_paths[k]), record)
+        if pretrains[k] is not None:  # kept until the record is written, as record_lineage_job keeps it
+            clear_checkpoint(pretrain_checkpoint_dir(pretrains[k]["model_path"]))
         items.append(record if summaries[k] is None else {**record, "pretrain_summary": summaries[k]})
     return {"items": items, "seconds": seconds}
 

@@ -41,6 +41,7 @@ def pretrain_candidate(
     fine_tune_horizon: int = 0,
     env_wrappers: Any = (),
     checkpoint_every: int = CHECKPOINT_EVERY,
+    keep_checkpoint: bool = False,
 ) -> dict[str, Any]:
     """Job: build candidate ``spec`` on the dataset's env, pretrain it offline, save it atomically.
 
@@ -56,6 +57,9 @@ def pretrain_candidate(
     :param checkpoint_every: gradient steps between two checkpoints in ``<model dir>/pretrain.partial/``
         (``sb3_active.experiments.stages.pretrain_checkpoint``): a job stopped midway resumes at its last one,
         to the same weights bit for bit; the folder is removed once the model is saved
+    :param keep_checkpoint: leave the folder, holding the finished pretraining, for the caller to remove once it
+        has kept what follows (a curve-bank job pretrains, then records its lineage: stopped while recording, the
+        job run again takes its pretrained model from there, with no gradient step)
     :return: summary ``{"name", "algo", "seed", "pretrain_steps", "seconds", "model_path"}`` (and
         ``"resumed_at_step"`` when it resumed; ``"seconds"`` then include the steps the stopped jobs finished)
     """
@@ -83,7 +87,8 @@ def pretrain_candidate(
     # bank point each model's logger at the run dir's own tb/ folder, wherever the run dir is then
     model.tensorboard_log = None
     path = atomic_write(model_path, model.save)
-    clear_checkpoint(folder)
+    if not keep_checkpoint:
+        clear_checkpoint(folder)
     env.close()
     return {
         "name": candidate.name,

@@ -11,8 +11,11 @@ is replaced atomically: the commit point. Folder layout (``k``: gradient steps d
     progress.json     # fingerprint, steps k, the model file, the RNG streams, seconds spent
     model_<k>.zip     # the newest only; older ones are removed once a newer one is committed
 
-A checkpoint made from other starting weights, data or settings is discarded with a warning. The folder is the
-caller's to remove once the pretrained model is saved (:func:`~sb3_active.online.recording_checkpoint.clear_checkpoint`).
+The last chunk's state is committed too: a job that finished pretraining and was stopped before its result was
+kept (a curve-bank job that pretrains, then records its lineage) takes the pretrained model from there, with no
+gradient step. A checkpoint made from other starting weights, data or settings is discarded with a warning. The
+folder is the caller's to remove once the pretrained model is kept
+(:func:`~sb3_active.online.recording_checkpoint.clear_checkpoint`).
 """
 
 from __future__ import annotations
@@ -63,8 +66,9 @@ def pretrain_resumable(
     callback: BaseCallback | None = None,
     schedule_steps: int | None = None,
 ) -> tuple[OffPolicyAlgorithm, PretrainResume]:
-    """``sb3_active.offline.pretrain(model, data, gradient_steps, ...)`` with a checkpoint every ``every`` steps in
-    ``folder``, resumed from when it holds one of this pretraining.
+    """``sb3_active.offline.pretrain(model, data, gradient_steps, ...)`` with a checkpoint every ``every`` steps and
+    after the last one in ``folder``, resumed from when it holds one of this pretraining (one of the last step:
+    the checkpoint's model is returned, no gradient step taken).
 
     :param model: a freshly built model (no pretraining yet): its weights are part of the fingerprint
     :param data: the ``OfflineData`` to pretrain on (its content hash is part of the fingerprint)
@@ -109,7 +113,7 @@ def pretrain_resumable(
             now = int(model.n_pretrain_steps)  # type: ignore[attr-defined]
             stopped = now < done + chunk  # a callback ended pretraining early: no checkpoint of a cut chunk
             done = now
-            if stopped or done >= gradient_steps:
+            if stopped:
                 break
             _commit(folder, key, model, done, capture_rng(model.action_space), resume.seconds + time.perf_counter()
                     - started)
