@@ -4,12 +4,16 @@ for SB3's stock off-policy models and every offline algorithm, and falls back to
 
 from __future__ import annotations
 
+import inspect
+
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3 import DDPG, SAC, TD3
 
 from sb3_active.offline import AWAC, CQL, IQL, TD3BC, CalQL, ReBRAC
+from sb3_active.online.deterministic_head import deterministic_head
 from sb3_active.online.evaluation import EvaluationProtocol, policy_actor, run_evaluation
 
 ALGOS = [SAC, TD3, DDPG, TD3BC, ReBRAC, IQL, CQL, CalQL, AWAC]
@@ -77,3 +81,97 @@ def test_it_is_predict_itself_where_predict_does_more() -> None:
     assert len(calls) == 2
     with pytest.raises(ValueError, match="Unexpected observation shape"):  # predict's own message for a bad shape
         policy_actor(_model(SAC), True)(np.zeros(5, dtype=np.float32))
+
+
+TQC_CROSSQ = pytest.importorskip("sb3_contrib")
+HEADED = [*ALGOS, TQC_CROSSQ.TQC]
+
+
+def _with_statistics(model, seed: int = 0):
+    """Offline policies normalise observations by their dataset's statistics: non-trivial ones here."""
+    policy = model.policy
+    if hasattr(policy, "set_observation_statistics"):
+        rng = np.random.default_rng(seed)
+        dim = model.observation_space.shape[0]
+        policy.set_observation_statistics(rng.normal(size=dim), rng.uniform(0.5, 2.0, size=dim))
+    return model
+
+
+def _equal_on_observations(model, head, n: int = 200) -> None:
+    policy = model.policy
+    policy.set_training_mode(False)
+    rng = np.random.default_rng(1)
+    obs = th.as_tensor(rng.uniform(-3.0, 3.0, size=(n, *model.observation_space.shape)))  # float64, as envs give
+    with th.inference_mode():
+        assert th.equal(head(obs), policy._predict(obs, deterministic=True))  # a batch
+        for row in obs:
+            one = row.reshape(1, -1)
+            fast, slow = head(one), policy._predict(one, deterministic=True)
+            assert fast.dtype == slow.dtype and th.equal(fast, slow)
+
+
+@pytest.mark.parametrize("activation", [th.nn.ReLU, th.nn.Tanh, th.nn.ELU, th.nn.LeakyReLU], ids=lambda a: a.__name__)
+@pytest.mark.parametrize("cls", HEADED, ids=lambda c: c.__name__)
+def test_the_deterministic_head_is_predicts_arithmetic_bit_for_bit(cls, activation) -> None:
+    offline = "normalize_observations" in inspect.signature(cls).parameters  # TD3+BC's normalisation, on
+    model = _with_statistics(cls("MlpPolicy", gym.make("Pendulum-v1"), seed=3,
+                                 policy_kwargs={"net_arch": [16, 16], "activation_fn": activation},
+                                 **({"normalize_observations": True} if offline else {})))
+    assert getattr(model.policy, "normalize_observations", False) == offline
+    head = deterministic_head(model.policy)
+    assert head is not None, f"{cls.__name__} with {activation.__name__} should take the lean path"
+    _equal_on_observations(model, head)
+
+
+def test_the_head_follows_weights_loaded_in_place() -> None:
+    model, other = _model(IQL), _with_statistics(_model(IQL), seed=5)
+    head = deterministic_head(model.policy)
+    model.policy.load_state_dict(other.policy.state_dict())  # copies into the same tensors, as set_parameters does
+    _equal_on_observations(model, head)
+    with th.inference_mode():
+        x = th.zeros(1, 3)
+        assert th.equal(head(x), other.policy._predict(x, deterministic=True))
+
+
+def test_the_head_is_none_where_predict_may_do_something_else() -> None:
+    from sb3_contrib import CrossQ
+
+    class Subclassed(type(_model(SAC).policy)):
+        pass
+
+    assert deterministic_head(_model(SAC, "Pendulum-v1").policy) is not None
+    assert deterministic_head(CrossQ("MlpPolicy", gym.make("Pendulum-v1"), seed=0).policy) is None  # batch renorm
+    assert deterministic_head(SAC("MlpPolicy", gym.make("Pendulum-v1"), use_sde=True, seed=0).policy) is None
+    assert deterministic_head(SAC(Subclassed, gym.make("Pendulum-v1"), seed=0).policy) is None
+    silu = SAC("MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs={"activation_fn": th.nn.SiLU}, seed=0)
+    assert deterministic_head(silu.policy) is None  # a layer the chain does not know
+    hooked = _model(TD3BC)
+    handle = hooked.policy.actor.mu[0].register_forward_hook(lambda module, args, out: out * 2)
+    assert deterministic_head(hooked.policy) is None
+    handle.remove()
+    assert deterministic_head(hooked.policy) is not None
+    handle = th.nn.modules.module.register_module_forward_hook(lambda module, args, out: None)
+    try:
+        assert deterministic_head(hooked.policy) is None
+    finally:
+        handle.remove()
+    # and the evaluation then acts through _predict, with predict's actions
+    model = SAC(Subclassed, gym.make("Pendulum-v1"), seed=0)
+    obs = np.ones(3, dtype=np.float32)
+    assert np.array_equal(policy_actor(model, True)(obs), model.predict(obs, deterministic=True)[0])
+
+
+@pytest.mark.parametrize("where", ["log_std", "mu", "latent_pi"])
+@pytest.mark.parametrize("cls", [SAC, CalQL], ids=lambda c: c.__name__)
+def test_a_nan_policy_gets_predicts_own_error(cls, where) -> None:
+    """``predict`` of a SAC-style policy fails on NaN (``Normal``'s argument check); the lean path as well."""
+    model = _model(cls)
+    layer = getattr(model.policy.actor, where)
+    with th.no_grad():
+        (layer[0] if isinstance(layer, th.nn.Sequential) else layer).bias[0] = float("nan")
+    obs = np.zeros(3, dtype=np.float32)
+    with pytest.raises(ValueError) as slow:
+        model.predict(obs, deterministic=True)
+    with pytest.raises(ValueError) as fast:
+        policy_actor(model, True)(obs)
+    assert str(fast.value) == str(slow.value)

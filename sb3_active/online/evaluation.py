@@ -28,6 +28,7 @@ from stable_baselines3.common.policies import BasePolicy
 
 from sb3_active.errors import LineageError
 from sb3_active.numbers import is_whole_number
+from sb3_active.online.deterministic_head import deterministic_head
 from sb3_active.online.rng import isolated_rng
 
 __all__ = [
@@ -122,7 +123,9 @@ def policy_actor(model: BaseAlgorithm, deterministic: bool) -> Callable[[np.ndar
     call; an evaluation makes thousands of calls to the same policy, so this sets eval mode once and keeps only the
     operations that make the action: the observation as a tensor (``obs_as_tensor``'s dtype, so the policy's own
     preprocessing casts it as before), ``policy._predict`` under ``torch.inference_mode`` (``predict`` uses
-    ``no_grad``: the same arithmetic), then ``predict``'s unscaling or clipping. It applies where ``predict`` would
+    ``no_grad``: the same arithmetic), as the flat chain of torch functions of
+    :func:`~sb3_active.online.deterministic_head.deterministic_head` where the policy class is one it knows, then
+    ``predict``'s unscaling or clipping. It applies where ``predict`` would
     do just that: a stock SB3 ``predict`` / ``obs_to_tensor`` (not overridden) and a deterministic policy on
     ``Box`` observation and action spaces; otherwise (a stochastic evaluation draws from torch's RNG, a ``Dict``
     observation, a custom ``predict``) it is ``model.predict`` itself.
@@ -146,13 +149,14 @@ def policy_actor(model: BaseAlgorithm, deterministic: bool) -> Callable[[np.ndar
     obs_shape, action_shape = policy.observation_space.shape, policy.action_space.shape
     low, high, squash, device = policy.action_space.low, policy.action_space.high, policy.squash_output, policy.device
     policy.set_training_mode(False)
+    head = deterministic_head(policy) or (lambda x: policy._predict(x, deterministic=True))
 
     def act(obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs)
         if obs.shape != obs_shape:  # predict's own check and message (a batch would be acted on as one)
             return model.predict(obs, deterministic=True)[0]
         with th.inference_mode():
-            action = policy._predict(th.as_tensor(obs.reshape((1, *obs_shape)), device=device), deterministic=True)
+            action = head(th.as_tensor(obs.reshape((1, *obs_shape)), device=device))
         action = action.cpu().numpy().reshape((-1, *action_shape))
         action = policy.unscale_action(action) if squash else np.clip(action, low, high)
         return action.squeeze(axis=0)
