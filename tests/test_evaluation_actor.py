@@ -5,6 +5,7 @@ for SB3's stock off-policy models and every offline algorithm, and falls back to
 from __future__ import annotations
 
 import inspect
+from unittest import mock
 
 import gymnasium as gym
 import numpy as np
@@ -175,3 +176,30 @@ def test_a_nan_policy_gets_predicts_own_error(cls, where) -> None:
     with pytest.raises(ValueError) as fast:
         policy_actor(model, True)(obs)
     assert str(fast.value) == str(slow.value)
+
+
+@pytest.mark.parametrize("name", ["iql", "awac", "calql", "td3bc"])
+def test_a_recorded_lineage_is_the_same_with_and_without_the_head(name) -> None:
+    """The values a lineage records (evaluations after fine-tuning, observation normalisation from the dataset)
+    are those of the ``_predict`` path bit for bit: banks recorded before the head still reproduce."""
+    from sb3_active.online.recording import record_lineage
+    from tests.test_active_offline import random_dataset
+    from tests.test_recording_checkpoint import ALGOS as RECORDED
+    from tests.test_recording_checkpoint import pendulum
+
+    data = random_dataset(5)
+    cls, extra = RECORDED[name]
+
+    def model():
+        m = cls("MlpPolicy", pendulum(), policy_kwargs={"net_arch": [16, 16]}, buffer_size=2000, batch_size=16,
+                learning_starts=5, seed=2, device="cpu", normalize_observations=True, **extra)
+        m.pretrain(data, gradient_steps=5)
+        assert deterministic_head(m.policy) is not None
+        return m
+
+    settings = {"n_iterations": 3, "train_steps": 30, "eval_steps": 120, "seed": 3}
+    lean = record_lineage(model(), pendulum, **settings)
+    with mock.patch("sb3_active.online.evaluation.deterministic_head", lambda policy: None):
+        through_predict = record_lineage(model(), pendulum, **settings)
+    np.testing.assert_array_equal(lean.values, through_predict.values)
+    assert len(set(lean.values.tolist())) > 1  # the lineage moved: the comparison is not of constants
