@@ -45,6 +45,7 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import mini_suite  # the study's config, CLI and facts helpers
+from _code_versions import reference_worktree
 
 ROOT = mini_suite.ROOT
 
@@ -83,19 +84,6 @@ def compare(committed: np.ndarray, new: np.ndarray) -> dict[str, Any]:
         "max_abs_difference": float(np.nanmax(diff)) if np.isfinite(diff).any() else 0.0,
         "n_different": int(np.sum(~((committed == new) | (np.isnan(committed) & np.isnan(new))))),
     }
-
-
-def reference_worktree(work: Path, rev: str) -> tuple[Path, str]:
-    """A git worktree of ``rev`` under ``work`` (made once) and its full commit id."""
-    full = subprocess.run(["git", "rev-parse", "--verify", f"{rev}^{{commit}}"], cwd=ROOT, capture_output=True,
-                          text=True, check=False).stdout.strip()
-    if not full:
-        raise SystemExit(f"--reference-code {rev!r} is not a commit of this repository")
-    tree = work / f"code_{full[:12]}"
-    if not (tree / "sb3_active").is_dir():
-        subprocess.run(["git", "worktree", "add", "--detach", "--force", str(tree), full], cwd=ROOT, check=True,
-                       capture_output=True)
-    return tree, full
 
 
 def record_with_code(tree: Path, config_file: Path, runs: Path, seed: int, log: Path) -> None:

@@ -91,19 +91,6 @@ def worker(args: argparse.Namespace) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------------------ the driver
-def reference_tree(work: Path, rev: str) -> tuple[Path, str]:
-    """A git worktree of ``rev`` under ``work`` (made once) and its full commit id."""
-    full = subprocess.run(["git", "rev-parse", "--verify", f"{rev}^{{commit}}"], cwd=ROOT, capture_output=True,
-                          text=True, check=False).stdout.strip()
-    if not full:
-        raise SystemExit(f"--reference {rev!r} is not a commit of this repository")
-    tree = work / f"code_{full[:12]}"
-    if not (tree / "sb3_active").is_dir():
-        subprocess.run(["git", "worktree", "add", "--detach", "--force", str(tree), full], cwd=ROOT, check=True,
-                       capture_output=True)
-    return tree, full
-
-
 def run_worker(tree: Path, argv: list[str]) -> dict[str, Any]:
     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
     done = subprocess.run([sys.executable, "-P", str(Path(__file__).resolve()), "--worker", *argv], env=env,
@@ -169,7 +156,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         out = worker(args)
         print(json.dumps(out))
         return out
-    tree, full = reference_tree(Path(args.work), args.reference)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))  # not in the worker: it imports the code under test
+    from _code_versions import reference_worktree
+
+    tree, full = reference_worktree(Path(args.work), args.reference)
     worker_argv = [a for a in argv if a not in ("--worker",)]
     load_before = "/".join(f"{x:.1f}" for x in os.getloadavg())
     best: dict[str, dict[str, float]] = {"reference": {}, "now": {}}
