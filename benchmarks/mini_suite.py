@@ -173,6 +173,18 @@ def _with_net_arch(entry: dict[str, Any], net_arch: list[int] | None) -> dict[st
     return entry
 
 
+def behavior_policy_file(spec: DatasetSpec, args: argparse.Namespace) -> Path | None:
+    """The checkpoint ``spec``'s dataset is collected with: ``--behavior-dir/<EnvId>/<level>.zip``, else the one
+    this project trained for an earlier bank of it (``--kept-behavior/<EnvId>/<level>.zip``, see
+    :func:`keep_behavior`); ``None``: the bank's CLI trains one (``policy: train``)."""
+    if spec.level is None:
+        return None
+    for root in (args.behavior_dir, getattr(args, "kept_behavior", None)):
+        if root is not None and (Path(root) / spec.env_id / f"{spec.level}.zip").is_file():
+            return Path(root) / spec.env_id / f"{spec.level}.zip"
+    return None
+
+
 def study_config(spec: DatasetSpec, args: argparse.Namespace) -> dict[str, Any]:
     """The experiment config (zoo dialect, as a dict) of one dataset at the requested scale."""
     scale = dict(SCALES[args.scale])
@@ -199,8 +211,8 @@ def study_config(spec: DatasetSpec, args: argparse.Namespace) -> dict[str, Any]:
     train_steps = scale["train_steps"] or min(4 * eval_steps, scale["train_cap"])
     n = int(scale["n_iterations"])
     collect: dict[str, Any] = {"n_steps": spec.n_steps, "seed": 0}
-    behavior = None if args.behavior_dir is None else Path(args.behavior_dir) / spec.env_id / f"{spec.level}.zip"
-    if behavior is not None and behavior.is_file():
+    behavior = behavior_policy_file(spec, args)
+    if behavior is not None:
         collect["policy"] = str(behavior.resolve())
     elif spec.level is not None:
         collect["policy"] = "train"
@@ -446,6 +458,37 @@ def _read_lines(path: Path) -> list[str]:
         return []
 
 
+def keep_behavior(carried: Path, spec: DatasetSpec, kept: Path, facts_file: Path) -> Path | None:
+    """Keep the behaviour policy a finished bank's CLI trained (``carried/behavior_policy.zip``) as
+    ``kept/<EnvId>/<level>.zip``, with its line in ``kept/<EnvId>/log.jsonl`` (``../shared/behavior``'s layout): a
+    dataset rebuilt later (another bank seed, a live run, another session) comes from the same policy instead of a
+    new training. Returns the kept file, or ``None`` when there is none to keep.
+
+    :raises SystemExit: a different policy is kept there already (two banks of one dataset id from two policies)
+    """
+    behavior = carried / "behavior_policy.zip"
+    if spec.level is None or not behavior.is_file():
+        return None
+    target = kept / spec.env_id / f"{spec.level}.zip"
+    digest = hashlib.sha256(behavior.read_bytes()).hexdigest()
+    if target.is_file() and hashlib.sha256(target.read_bytes()).hexdigest() != digest:
+        raise SystemExit(f"{from_root(target)} holds another behaviour policy than {from_root(behavior)}: the "
+                         f"banks of {spec.dataset_id} would come from two datasets. Fix: keep one of them.")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(behavior, target)
+    facts = json.loads(facts_file.read_text()) if facts_file.is_file() else {}
+    record = {
+        "level": spec.level, "file": target.name, "algorithm": "SAC", "training_steps": TRAIN_BEHAVIOR_STEPS[spec.level],
+        "sha256": digest, "trained_by": f"sb3-active bank ({spec.name}'s study config, dataset.collect.policy: train)",
+        "dataset_id": spec.dataset_id, "dataset_sha256": (facts.get("dataset_fingerprint") or {}).get("sha256"),
+        "dataset_mean_return": facts.get("dataset_return"),
+    }
+    log = target.parent / "log.jsonl"
+    lines = [line for line in _read_lines(log) if line.strip() and json.loads(line).get("level") != spec.level]
+    log.write_text("\n".join([*lines, json.dumps(record)]) + "\n")
+    return target
+
+
 def stage_carry(spec: DatasetSpec, args: argparse.Namespace, work: Path, results: Path) -> None:
     """Save what each bank of ``spec`` has recorded so far into ``--carry`` (its finished lineage records, each
     stamped with its dataset's SHA-256, with their candidates' pretraining records; a behaviour policy trained
@@ -456,6 +499,9 @@ def stage_carry(spec: DatasetSpec, args: argparse.Namespace, work: Path, results
         dest = carry_path(carry, spec.name, seed)
         if result_bank_path(results, args.tag, spec.name, seed).is_file():
             if dest.is_dir():
+                kept = keep_behavior(dest, spec, Path(args.kept_behavior), facts_path(results, args.tag, spec.name, seed))
+                if kept is not None:
+                    say(f"bank {spec.name} seed {seed}: its behaviour policy is kept in {from_root(kept)}")
                 shutil.rmtree(dest)
                 say(f"bank {spec.name} seed {seed} is in {from_root(results)}: its carried state {from_root(dest)} is removed")
             continue
@@ -1206,6 +1252,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--behavior-dir", default=str(ROOT.parent / "shared" / "behavior"),
                    help="folder of <EnvId>/<level>.zip SB3 checkpoints to build missing datasets with; without "
                    "one, a SAC behaviour policy is trained first (default: ../shared/behavior)")
+    p.add_argument("--kept-behavior", default=str(ROOT / "benchmarks" / "results" / "behavior"),
+                   help="behaviour policies trained here for finished banks (<EnvId>/<level>.zip, kept by --stages "
+                   "carry), used where --behavior-dir has none (default: benchmarks/results/behavior)")
     p.add_argument("--scale", choices=sorted(SCALES), default="mini")
     p.add_argument("--net-arch", type=lambda s: [int(x) for x in s.split(",")], default=None,
                    help="hidden layers, e.g. 64,64 (default: the scale's)")

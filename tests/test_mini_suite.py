@@ -316,3 +316,51 @@ def test_the_jobs_in_flight_are_carried_and_resumed_in_another_work_dir(tmp_path
     assert bank["values"] == full["values"]
     driver.main([*second, "--stages", "carry"])
     assert not kept.exists()
+
+
+def test_a_finished_banks_trained_behaviour_policy_is_kept_and_used_again(tmp_path):
+    """--stages carry, once a bank is in the results, moves the behaviour policy its CLI trained into
+    --kept-behavior/<EnvId>/<level>.zip with a log.jsonl line; a later study config collects from it (a
+    --behavior-dir checkpoint still comes first), instead of training a new policy."""
+    driver = _driver()
+    spec = driver.DatasetSpec.parse("swimmer-medium")
+    kept, shared, results, carry, work = (tmp_path / d for d in ("kept", "shared", "results", "carry", "work"))
+    argv = ["--datasets", "swimmer-medium", "--behavior-dir", str(shared), "--kept-behavior", str(kept), "--results",
+            str(results), "--carry", str(carry), "--work", str(work)]
+    args = driver.parse_args(argv)
+    assert driver.study_config(spec, args)["swimmer-medium"]["dataset"]["collect"]["policy"] == "train"
+
+    carried = driver.carry_path(carry, "swimmer-medium", 0)
+    carried.mkdir(parents=True)
+    (carried / "behavior_policy.zip").write_bytes(b"policy one")
+    driver.stage_carry(spec, args, work, results)  # the bank is not in the results yet: nothing is kept
+    assert carried.is_dir() and not kept.exists()
+    results.mkdir()
+    driver.result_bank_path(results, args.tag, "swimmer-medium", 0).write_text("{}")
+    driver.facts_path(results, args.tag, "swimmer-medium", 0).write_text(json.dumps(
+        {"dataset_fingerprint": {"sha256": "ab" * 32}, "dataset_return": 41.5}))
+    driver.stage_carry(spec, args, work, results)
+    policy = kept / "Swimmer-v5" / "medium.zip"
+    assert not carried.exists() and policy.read_bytes() == b"policy one"
+    (line,) = (kept / "Swimmer-v5" / "log.jsonl").read_text().splitlines()
+    record = json.loads(line)
+    assert record["level"] == "medium" and record["training_steps"] == 90_000 and record["algorithm"] == "SAC"
+    assert record["dataset_sha256"] == "ab" * 32 and record["dataset_mean_return"] == 41.5
+    assert record["dataset_id"] == "sb3active/swimmer/medium-v0" and len(record["sha256"]) == 64
+
+    collect = driver.study_config(spec, args)["swimmer-medium"]["dataset"]["collect"]
+    assert collect["policy"] == str(policy.resolve()) and "train" not in collect
+    (shared / "Swimmer-v5").mkdir(parents=True)
+    (shared / "Swimmer-v5" / "medium.zip").write_bytes(b"shared")
+    assert driver.study_config(spec, args)["swimmer-medium"]["dataset"]["collect"]["policy"] == str(
+        (shared / "Swimmer-v5" / "medium.zip").resolve())
+
+    carried.mkdir(parents=True)  # the same policy again: kept once, one log line
+    (carried / "behavior_policy.zip").write_bytes(b"policy one")
+    assert driver.keep_behavior(carried, spec, kept, tmp_path / "no_facts.json") == policy
+    assert len((kept / "Swimmer-v5" / "log.jsonl").read_text().splitlines()) == 1
+    (carried / "behavior_policy.zip").write_bytes(b"policy two")  # another policy for the same dataset id
+    with pytest.raises(SystemExit, match="another behaviour policy"):
+        driver.keep_behavior(carried, spec, kept, tmp_path / "no_facts.json")
+    assert driver.keep_behavior(carried, driver.DatasetSpec.parse("tiny=Swimmer-v5:x/y-v0:10"), kept,
+                                tmp_path / "no_facts.json") is None  # a dataset of no level: nothing to keep
