@@ -384,9 +384,12 @@ def gather_facts(
     """The facts this machine holds now (``None`` for each it does not); ``packages``, the versions installed
     here, only where this machine holds the bank's run dir (so, most likely, recorded it). The dataset's return
     is read only from the very dataset the bank was made with: its fingerprint is the run dir's, or the one kept
-    in the facts; with neither, the return is not read (a kept value stays)."""
-    jobs = job_seconds(work, name, seed)
-    fingerprint = run_dir_dataset_fingerprint(work, name, seed) or kept_fingerprint
+    in the facts; with neither, the return is not read (a kept value stays). A work dir that does not hold the
+    bank itself (one that only ran its live run, from kept candidates) gives no job times, packages or dataset
+    fingerprint: those are the recording machine's."""
+    holds_bank = bank_path(work, name, seed).is_file()
+    jobs = job_seconds(work, name, seed) if holds_bank else None
+    fingerprint = (run_dir_dataset_fingerprint(work, name, seed) if holds_bank else None) or kept_fingerprint
     return {
         "dataset_fingerprint": fingerprint,
         "dataset_return": dataset_return(dataset_id, fingerprint) if dataset_id and fingerprint else None,
@@ -489,6 +492,42 @@ def keep_behavior(carried: Path, spec: DatasetSpec, kept: Path, facts_file: Path
     return target
 
 
+def pretrained_path(kept: Path, name: str, seed: int) -> Path:
+    """``KEPT/<name>_seed<s>/``: a finished bank's pretrained candidates (``<candidate>/{model.zip,candidate.json}``),
+    committed so that its live runs (the winning rule's check, issue 20) need no pretraining on another machine."""
+    return kept / f"{name}_seed{seed}"
+
+
+def keep_pretrained(sources: list[Path], dest: Path) -> int:
+    """Copy each candidate folder's ``model.zip`` and ``candidate.json`` found in ``sources`` (candidates folders,
+    the first that has a candidate wins) into ``dest/<candidate>/``, where ``dest`` lacks it; returns how many
+    candidates ``dest`` holds."""
+    for source in sources:
+        for model in sorted(source.glob("*/model.zip")):
+            info, target = model.with_name("candidate.json"), dest / model.parent.name
+            if info.is_file() and not (target / "candidate.json").is_file():
+                target.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(model, target / "model.zip")
+                shutil.copyfile(info, target / "candidate.json")  # last: the folder's commit point
+    return len(list(dest.glob("*/candidate.json")))
+
+
+def restore_pretrained(kept: Path, seed_dir: Path) -> int:
+    """Put a finished bank's kept candidates (:func:`keep_pretrained`) into run dir ``seed_dir`` where it has none;
+    returns how many were restored. Their records' fingerprints decide whether a run uses them (another dataset:
+    pretrained again)."""
+    restored = 0
+    for info in sorted(kept.glob("*/candidate.json")):
+        target = seed_dir / "candidates" / info.parent.name
+        if (target / "candidate.json").exists() or (target / "pretrain.partial").exists():
+            continue
+        target.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(info.with_name("model.zip"), target / "model.zip")
+        shutil.copyfile(info, target / "candidate.json")
+        restored += 1
+    return restored
+
+
 def stage_carry(spec: DatasetSpec, args: argparse.Namespace, work: Path, results: Path) -> None:
     """Save what each bank of ``spec`` has recorded so far into ``--carry`` (its finished lineage records, each
     stamped with its dataset's SHA-256, with their candidates' pretraining records; a behaviour policy trained
@@ -498,6 +537,11 @@ def stage_carry(spec: DatasetSpec, args: argparse.Namespace, work: Path, results
     for seed in args.bank_seeds:
         dest = carry_path(carry, spec.name, seed)
         if result_bank_path(results, args.tag, spec.name, seed).is_file():
+            models = keep_pretrained([work / "runs" / spec.name / f"seed_{seed}" / "candidates", dest / "candidates"],
+                                     pretrained_path(Path(args.kept_pretrained), spec.name, seed))
+            if models:
+                say(f"bank {spec.name} seed {seed}: {models} pretrained candidate(s) kept in "
+                    f"{from_root(pretrained_path(Path(args.kept_pretrained), spec.name, seed))} for its live runs")
             if dest.is_dir():
                 kept = keep_behavior(dest, spec, Path(args.kept_behavior), facts_path(results, args.tag, spec.name, seed))
                 if kept is not None:
@@ -520,12 +564,15 @@ def stage_carry(spec: DatasetSpec, args: argparse.Namespace, work: Path, results
             (dest / path.name).write_text(json.dumps(rec, indent=1) + "\n")
         if behavior is not None:
             shutil.copyfile(behavior, dest / "behavior_policy.zip")
-        # the pretraining records of the carried lineages' candidates (their job times: the compute accounting)
+        # the pretraining records of the carried lineages' candidates (their job times: the compute accounting) and
+        # their pretrained models where this work dir has them (the live runs start from them: no pretraining again)
         carried = {json.loads(p.read_text()).get("name") for p in records}
         for info in sorted((bank_dir.parent / "candidates").glob("*/candidate.json")):
             if info.parent.name in carried:
                 (dest / "candidates" / info.parent.name).mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(info, dest / "candidates" / info.parent.name / "candidate.json")
+                for item in (info, info.with_name("model.zip")):
+                    if item.is_file():
+                        shutil.copyfile(item, dest / "candidates" / info.parent.name / item.name)
         in_flight = carry_in_flight(bank_dir.parent, dest / IN_FLIGHT, carried)
         manifest = {**carry_manifest(work, spec.name, seed, [p.name for p in records], behavior),
                     "in_flight": in_flight}
@@ -644,10 +691,12 @@ def restore_carry(carry: Path, name: str, seed: int, work: Path) -> bool:
         if not (bank_dir / path.name).exists():
             shutil.copyfile(path, bank_dir / path.name)
             restored += 1
-    for info in sorted(src.glob("candidates/*/candidate.json")):  # job times only: no model comes with them
+    for info in sorted(src.glob("candidates/*/candidate.json")):  # job times, and the model where it was carried
         target = bank_dir.parent / "candidates" / info.parent.name / "candidate.json"
         if not target.exists():
             target.parent.mkdir(parents=True, exist_ok=True)
+            if info.with_name("model.zip").is_file():
+                shutil.copyfile(info.with_name("model.zip"), target.with_name("model.zip"))
             shutil.copyfile(info, target)
     behavior, target = src / "behavior_policy.zip", work / "runs" / name / "behavior_policy.zip"
     if behavior.is_file() and not target.exists():
@@ -693,15 +742,26 @@ def stage_live(spec: DatasetSpec, config_file: Path, args: argparse.Namespace, w
     for rule in args.live_rules:
         config = live_config(config_file, rule)
         for seed in args.bank_seeds:
-            if not bank_path(work, spec.name, seed).is_file():
-                continue
-            if json.loads(bank_path(work, spec.name, seed).read_text())["metadata"].get("mixed_datasets"):
+            bank_file = bank_path(work, spec.name, seed)
+            if not bank_file.is_file():  # recorded on another machine: its bank and kept candidates are committed
+                bank_file = result_bank_path(results, args.tag, spec.name, seed)
+                if not bank_file.is_file():
+                    continue
+                restored = restore_pretrained(pretrained_path(Path(args.kept_pretrained), spec.name, seed),
+                                              work / "runs" / spec.name / f"seed_{seed}")
+                if restored:
+                    say(f"bank {spec.name} seed {seed}: {restored} kept pretrained candidate(s) restored for its live run")
+                # the candidates none were kept of are pretrained here, as the bank's own jobs did (same config, seed
+                # and dataset: the same weights); pretrain skips those restored
+                run_cli(["pretrain", from_root(config_file), "--run-dir", from_root(work / "runs"), "--seed", str(seed),
+                         "--no-progress", *parallel_args(args)], work / "logs" / f"{spec.name}_pretrain_seed{seed}.log")
+            if json.loads(bank_file.read_text())["metadata"].get("mixed_datasets"):
                 say(f"bank {spec.name} seed {seed} mixes lineages of two datasets (carried from another machine): "
                     "no live run can equal its replay, so none is run")
                 continue
             source = work / "runs" / spec.name / f"seed_{seed}" / "candidates"
             target = live_root(work, rule) / spec.name / f"seed_{seed}" / "candidates"
-            if rule != STUDY_RULE and not target.is_dir():
+            if rule != STUDY_RULE and not target.is_dir() and source.is_dir():
                 staging = target.with_name("candidates.copying")
                 shutil.rmtree(staging, ignore_errors=True)
                 shutil.copytree(source, staging)
@@ -1252,9 +1312,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--behavior-dir", default=str(ROOT.parent / "shared" / "behavior"),
                    help="folder of <EnvId>/<level>.zip SB3 checkpoints to build missing datasets with; without "
                    "one, a SAC behaviour policy is trained first (default: ../shared/behavior)")
-    p.add_argument("--kept-behavior", default=str(ROOT / "benchmarks" / "results" / "behavior"),
+    p.add_argument("--kept-behavior", default=None,
                    help="behaviour policies trained here for finished banks (<EnvId>/<level>.zip, kept by --stages "
-                   "carry), used where --behavior-dir has none (default: benchmarks/results/behavior)")
+                   "carry), used where --behavior-dir has none (default: RESULTS/behavior)")
+    p.add_argument("--kept-pretrained", default=None,
+                   help="finished banks' pretrained candidates (<dataset>_seed<s>/<candidate>/), kept by --stages carry "
+                   "for their live runs on another machine (default: RESULTS/pretrained)")
     p.add_argument("--scale", choices=sorted(SCALES), default="mini")
     p.add_argument("--net-arch", type=lambda s: [int(x) for x in s.split(",")], default=None,
                    help="hidden layers, e.g. 64,64 (default: the scale's)")
@@ -1287,6 +1350,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--notes", default="", help="text for a Notes section of the markdown (e.g. compute not "
                    "recorded by the driver)")
     args = p.parse_args(argv)
+    args.kept_pretrained = args.kept_pretrained or str(Path(args.results) / "pretrained")
+    args.kept_behavior = args.kept_behavior or str(Path(args.results) / "behavior")
     if args.subset_size < 2:
         p.error("--subset-size must be at least 2")
     from sb3_active.selection.rules import RULES

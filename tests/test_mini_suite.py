@@ -8,6 +8,7 @@ import importlib.util
 import json
 import shutil
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -212,6 +213,7 @@ def test_an_unfinished_bank_is_carried_to_another_work_dir(tmp_path, monkeypatch
     sha = manifest["dataset_fingerprint"]["sha256"]
     assert manifest["lineages"] == ["lineage_000.json", "lineage_001.json"] and manifest["packages"]["torch"]
     assert len(list(kept.glob("candidates/*/candidate.json"))) == 2
+    assert len(list(kept.glob("candidates/*/model.zip"))) == 2  # the recorded candidates' models, for live runs
     assert json.loads((kept / "lineage_001.json").read_text())["dataset_sha256"] == sha
 
     # another machine: a new work dir, the same dataset (so the bank is one dataset's); two lineages recorded there
@@ -222,12 +224,51 @@ def test_an_unfinished_bank_is_carried_to_another_work_dir(tmp_path, monkeypatch
     assert "2 carried lineage record(s) restored" in out and "--allow-other-datasets" in out
     log = (tmp_path / "w2" / "logs" / "tiny_bank_seed0.log").read_text()
     assert "Recording 2 of 4 lineages" in log and "pretrains its candidate first" in log
-    assert len(list((tmp_path / "w2" / "runs" / "tiny" / "seed_0" / "candidates").glob("*/model.zip"))) == 2
+    w2_candidates = tmp_path / "w2" / "runs" / "tiny" / "seed_0" / "candidates"
+    assert len(list(w2_candidates.glob("*/model.zip"))) == 4  # two carried, two pretrained here
+    for model in kept.glob("candidates/*/model.zip"):
+        assert (w2_candidates / model.parent.name / "model.zip").read_bytes() == model.read_bytes()
     assert driver.job_seconds(tmp_path / "w2", "tiny", 0)["pretraining_jobs"] == 4  # the carried ones' included
     bank = json.loads((results / "mini_suite_bank_tiny_seed0.json").read_text())
     assert bank["values"] == full["values"] and "mixed_datasets" not in bank["metadata"]
+    facts = json.loads((results / "mini_suite_facts_tiny_seed0.json").read_text())
     driver.main([*second, "--stages", "carry"])
     assert not kept.exists()
+    pretrained = results / "pretrained" / "tiny_seed0"  # kept for the bank's live runs
+    assert sorted(p.parent.name for p in pretrained.glob("*/model.zip")) == sorted(bank["names"])
+
+    # a live run on another machine, from the committed bank and its kept candidates: nothing is pretrained
+    # again, the live run equals the replay, and the recording machine's facts stay
+    fourth = [*small, "--work", str(tmp_path / "w4"), "--results", str(results), "--carry", str(carry)]
+    capsys.readouterr()
+    driver.main([*fourth, "--stages", "live"])
+    assert "4 kept pretrained candidate(s) restored for its live run" in capsys.readouterr().out
+    assert "Pretraining 0 of 4 candidates" in (tmp_path / "w4" / "logs" / "tiny_pretrain_seed0.log").read_text()
+    for info in pretrained.glob("*/candidate.json"):  # untouched: the run used them as they were
+        assert (tmp_path / "w4" / "runs" / "tiny" / "seed_0" / "candidates" / info.parent.name /
+                "candidate.json").read_bytes() == info.read_bytes()
+    after = json.loads((results / "mini_suite_facts_tiny_seed0.json").read_text())
+    assert after["job_seconds"] == facts["job_seconds"] and after["packages"] == facts["packages"]
+    assert after["dataset_fingerprint"] == facts["dataset_fingerprint"] and after.get("live_history")
+    summary = driver.main([*fourth, "--stages", "analysis", "--subsets", "2", "--subset-size", "2",
+                           "--replay-seeds", "1"])
+    check = summary["datasets"]["tiny"]["banks"][0]["live"]
+    assert check["finished"] and check["choices_equal"] and check["values_equal"]
+    assert check["returned_live"] == check["returned_replay"]
+    # no kept candidates (a bank recorded before they were kept): pretrained again first, to the same weights
+    fifth = [*small, "--work", str(tmp_path / "w5"), "--results", str(results), "--carry", str(carry),
+             "--kept-pretrained", str(tmp_path / "none")]
+    driver.main([*fifth, "--stages", "live"])
+    assert "Pretraining 4 of 4 candidates" in (tmp_path / "w5" / "logs" / "tiny_pretrain_seed0.log").read_text()
+    for model in pretrained.glob("*/model.zip"):
+        fresh = tmp_path / "w5" / "runs" / "tiny" / "seed_0" / "candidates" / model.parent.name / "model.zip"
+        with zipfile.ZipFile(model) as kept_zip, zipfile.ZipFile(fresh) as fresh_zip:
+            assert kept_zip.read("policy.pth") == fresh_zip.read("policy.pth")  # the same weights, bit for bit
+    (tmp_path / "w4").rename(tmp_path / "w4.done")  # the analysis reads the live run of w5 now
+    summary = driver.main([*fifth, "--stages", "analysis", "--subsets", "2", "--subset-size", "2",
+                           "--replay-seeds", "1"])
+    check = summary["datasets"]["tiny"]["banks"][0]["live"]
+    assert check["finished"] and check["choices_equal"] and check["values_equal"]
 
     # carried from another dataset: kept, said, and no live run
     (results / "mini_suite_bank_tiny_seed0.json").unlink()
