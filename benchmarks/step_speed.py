@@ -72,6 +72,9 @@ def worker(args: argparse.Namespace) -> dict[str, Any]:
     import sb3_active
     from sb3_active.offline import pretrain
 
+    package = Path(sb3_active.__file__).resolve().parent
+    if package != Path(os.environ["STEP_SPEED_PACKAGE"]):  # before any timing: the code under test or nothing
+        raise SystemExit(f"the worker imported {package}, not {os.environ['STEP_SPEED_PACKAGE']}")
     th.set_num_threads(1)
     sys.path.insert(0, str(Path(sb3_active.__file__).resolve().parents[1] / "benchmarks"))
     from manager_overhead import random_dataset  # the code tree's own copy (the same function in both)
@@ -87,20 +90,19 @@ def worker(args: argparse.Namespace) -> dict[str, Any]:
         transitions = args.iterations * (args.train_steps + args.eval_steps)
         rows[algo] = {"cpu_ms_per_transition": 1e3 * (more - one) / transitions,
                       "cpu_s_1_iteration": one, f"cpu_s_{1 + args.iterations}_iterations": more}
-    return {"package": str(Path(sb3_active.__file__).resolve().parent), "rows": rows}
+    return {"package": str(package), "rows": rows}
 
 
 # ------------------------------------------------------------------------------------------ the driver
 def run_worker(tree: Path, argv: list[str]) -> dict[str, Any]:
-    env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
+    """Run :func:`worker` in a process with ``tree``'s package first on the path; it refuses to time another one."""
+    expected = str((tree / "sb3_active").resolve())
+    env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1", "STEP_SPEED_PACKAGE": expected}
     done = subprocess.run([sys.executable, "-P", str(Path(__file__).resolve()), "--worker", *argv], env=env,
                           cwd=tree, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         raise SystemExit(f"the worker on {tree} failed:\n{done.stderr[-3000:]}")
-    out = json.loads(done.stdout.strip().splitlines()[-1])
-    if Path(out["package"]) != (tree / "sb3_active").resolve():
-        raise SystemExit(f"the worker imported {out['package']}, not {tree / 'sb3_active'}")
-    return out
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def markdown(result: dict[str, Any]) -> str:
