@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         verdict = "the committed facts kept none (the bank predates that record)"
     else:
         verdict = "the same dataset" if (fingerprint or {}).get("sha256") == kept.get("sha256") else "another dataset"
-    command = "python benchmarks/lineage_repro.py " + shlex.join(argv if argv is not None else sys.argv[1:])
+    command = "python benchmarks/lineage_repro.py " + shlex.join(mini_suite.portable(argv if argv is not None else sys.argv[1:]))
     result = {
         "bank_file": mini_suite.from_root(bank_file),
         "lineage": bank["names"][0],

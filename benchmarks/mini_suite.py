@@ -265,6 +265,18 @@ def from_root(path: Path) -> str:
         return str(path)
 
 
+def portable(argv: list[str]) -> list[str]:
+    """The command's arguments with absolute paths made relative to the repository (``../shared/behavior``), so
+    the results file names no path of the machine that ran it."""
+    def one(arg: str) -> str:
+        flag, eq, value = arg.partition("=")
+        if eq and flag.startswith("--") and os.path.isabs(value):
+            return f"{flag}={os.path.relpath(value, ROOT)}"
+        return os.path.relpath(arg, ROOT) if os.path.isabs(arg) else arg
+
+    return [one(a) for a in argv]
+
+
 def compute_file(work: Path, name: str, seed: int) -> Path:
     return work / "logs" / f"{name}_bank_seed{seed}.compute.json"
 
@@ -1397,7 +1409,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             f"{args.replay_seeds} replay seeds per problem.")
         summary["plots"] = sorted(p.name for p in results.glob(f"{args.tag}_*.png"))
         summary["notes"] = args.notes
-        command = "python benchmarks/mini_suite.py " + shlex.join(argv if argv is not None else sys.argv[1:])
+        command = "python benchmarks/mini_suite.py " + shlex.join(portable(argv if argv is not None else sys.argv[1:]))
         meta = machine_meta()
         summary["meta"] = {**meta, "command": command, "analysis_seconds": time.time() - t0}
         results.mkdir(parents=True, exist_ok=True)

@@ -74,18 +74,6 @@ def write_config(args: argparse.Namespace, work: Path) -> tuple[Path, str]:
     return path, spec.name
 
 
-def portable(argv: list[str]) -> list[str]:
-    """The command's arguments with absolute paths made relative to the repository (``../shared/behavior``), so
-    the results file names no path of the machine that ran it."""
-    def one(arg: str) -> str:
-        flag, eq, value = arg.partition("=")
-        if eq and flag.startswith("--") and os.path.isabs(value):
-            return f"{flag}={os.path.relpath(value, ROOT)}"
-        return os.path.relpath(arg, ROOT) if os.path.isabs(arg) else arg
-
-    return [one(a) for a in argv]
-
-
 def run(argv: list[str], log: Path) -> tuple[float, float]:
     """Run a CLI command; return its wall and CPU (children's user + system) seconds."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -152,7 +140,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                    "device": args.device,
                    "pretrain_steps": args.pretrain_steps, "n_iterations": args.n_iterations,
                    "command": "python benchmarks/stacked_engine.py " + shlex.join(
-                       portable(argv if argv is not None else sys.argv[1:]))}
+                       mini_suite.portable(argv if argv is not None else sys.argv[1:]))}
     results.mkdir(parents=True, exist_ok=True)
     (results / f"{args.tag}.json").write_text(json.dumps(out, indent=1) + "\n")
     (results / f"{args.tag}.md").write_text(markdown(out, yaml.safe_load(config.read_text())[name]))

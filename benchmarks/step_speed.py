@@ -160,6 +160,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         return out
     sys.path.insert(0, str(Path(__file__).resolve().parent))  # not in the worker: it imports the code under test
     from _code_versions import reference_worktree
+    from mini_suite import portable
 
     tree, full = reference_worktree(Path(args.work), args.reference)
     worker_argv = [a for a in argv if a not in ("--worker",)]
@@ -181,7 +182,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         rows[algo] = {"reference_ms": ref, "ms": now, "vs_reference": now / ref,
                       "reference_vs_sac": ref / best["reference"]["sac"], "vs_sac": now / best["now"]["sac"]}
     result = {
-        "command": "OMP_NUM_THREADS=1 python benchmarks/step_speed.py " + shlex.join(argv),
+        "command": "OMP_NUM_THREADS=1 python benchmarks/step_speed.py " + shlex.join(portable(argv)),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "commit": commit, "reference_commit": full,
         "cpus": os.cpu_count(), "load_before": load_before,
         "load_after": "/".join(f"{x:.1f}" for x in os.getloadavg()),

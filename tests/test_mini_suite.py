@@ -405,3 +405,14 @@ def test_a_finished_banks_trained_behaviour_policy_is_kept_and_used_again(tmp_pa
         driver.keep_behavior(carried, spec, kept, tmp_path / "no_facts.json")
     assert driver.keep_behavior(carried, driver.DatasetSpec.parse("tiny=Swimmer-v5:x/y-v0:10"), kept,
                                 tmp_path / "no_facts.json") is None  # a dataset of no level: nothing to keep
+
+
+def test_commands_written_to_results_name_no_absolute_path(tmp_path):
+    driver = _driver()
+    shared = ROOT.parent / "shared" / "behavior"
+    argv = ["--datasets", "swimmer-medium", "--behavior-dir", str(shared), f"--work={ROOT / 'benchmarks' / 'work'}",
+            "--results", str(tmp_path)]
+    out = driver.portable(argv)
+    assert out[:3] == ["--datasets", "swimmer-medium", "--behavior-dir"] and out[3] == "../shared/behavior"
+    assert out[4] == "--work=benchmarks/work" and not any(Path(a.partition("=")[2] or a).is_absolute() for a in out)
+    assert driver.portable(["--n-iterations", "5", "relative/path"]) == ["--n-iterations", "5", "relative/path"]
