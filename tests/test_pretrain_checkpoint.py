@@ -6,6 +6,8 @@ is discarded."""
 from __future__ import annotations
 
 import json
+import zipfile
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -159,6 +161,10 @@ def test_a_pretraining_job_stopped_midway_resumes_and_saves_the_same_model(tiny_
     kept = job("kept", checkpoint_every=10, keep_checkpoint=True)
     folder = pretrain_checkpoint_dir(tmp_path / "kept" / "model.zip")
     assert "resumed_at_step" not in kept and json.loads((folder / "progress.json").read_text())["steps"] == 30
+    assert kwargs["tensorboard_log"] and Path(kwargs["tensorboard_log"]).is_absolute()
+    with zipfile.ZipFile(folder / "model_30.zip") as saved:  # no path of this machine in a checkpoint that is carried
+        data = saved.read("data").decode()
+    assert kwargs["tensorboard_log"] not in data and '"tensorboard_log": null' in data
     (tmp_path / "kept" / "model.zip").unlink()
     reported: list[int] = []
     again = job("kept", checkpoint_every=10, progress=reported.append)

@@ -140,7 +140,13 @@ def _load_progress(folder: Path, key: Mapping[str, Any]) -> dict[str, Any] | Non
 def _commit(folder: Path, key: Mapping[str, Any], model: OffPolicyAlgorithm, steps: int, rng: dict[str, Any],
             seconds: float) -> None:
     name = f"model_{steps}.zip"
-    atomic_write(folder / name, model.save)
+    # saved without its tensorboard_log, an absolute path SB3 keeps in the zip (a carried checkpoint is committed);
+    # a resume takes the live job's own (``pretrain_resumable``)
+    tensorboard_log, model.tensorboard_log = model.tensorboard_log, None
+    try:
+        atomic_write(folder / name, model.save)
+    finally:
+        model.tensorboard_log = tensorboard_log
     atomic_write_json(folder / "progress.json", {"fingerprint": dict(key), "steps": steps, "model": name, "rng": rng,
                                                  "seconds": float(seconds)})
     for old in folder.glob("model_*.zip"):
