@@ -35,7 +35,7 @@ from sb3_active.callbacks.budget import BudgetLedger
 from sb3_active.errors import RunDirError
 from sb3_active.storage import atomic_write_json, read_json_file, to_jsonable
 
-__all__ = ["PROGRESS_FILE", "RecordingCheckpoint", "clear_checkpoint", "restored_arrays"]
+__all__ = ["PROGRESS_FILE", "RecordingCheckpoint", "clear_checkpoint", "matching_progress", "restored_arrays"]
 
 #: the checkpoint's commit point
 PROGRESS_FILE = "progress.json"
@@ -60,24 +60,11 @@ class RecordingCheckpoint:
     def load(self) -> dict[str, Any] | None:
         """The committed progress to resume from, or ``None`` (no checkpoint, or one made with other settings:
         then the folder is emptied, with a warning naming what differs)."""
-        if not self.progress_path.exists():
-            return None
-        saved = read_json_file(
-            self.progress_path, "a recorded lineage's checkpoint",
-            fix=f"delete the folder '{self.folder}' to record the lineage from its start.",
-            keys=("fingerprint", "iteration", "lineage", "values", "ledger"),
+        return matching_progress(
+            self.folder, self.fingerprint, ("fingerprint", "iteration", "lineage", "values", "ledger"),
+            what="checkpoint", description="a recorded lineage's checkpoint",
+            restart="the lineage is recorded from its start", fix="record the lineage from its start", stacklevel=4,
         )
-        differs = sorted(k for k in {*saved["fingerprint"], *self.fingerprint}
-                         if saved["fingerprint"].get(k) != self.fingerprint.get(k))
-        if differs:
-            warnings.warn(
-                f"the checkpoint in '{self.folder}' was made with other settings ({', '.join(differs)} differ): "
-                "it is discarded and the lineage is recorded from its start.",
-                stacklevel=3,
-            )
-            clear_checkpoint(self.folder)
-            return None
-        return saved
 
     def commit(
         self,
@@ -105,6 +92,40 @@ class RecordingCheckpoint:
         for t in range(iteration):
             for stale in (f"model_it{t}.zip", f"rng_it{t}.json"):
                 (self.folder / stale).unlink(missing_ok=True)
+
+
+def matching_progress(
+    folder: Path,
+    fingerprint: Mapping[str, Any],
+    keys: tuple[str, ...],
+    *,
+    what: str,
+    description: str,
+    restart: str,
+    fix: str,
+    stacklevel: int = 3,
+) -> dict[str, Any] | None:
+    """A checkpoint folder's committed ``progress.json`` when it was made with ``fingerprint``; ``None`` when there
+    is none, or when it was made with other settings: the folder is then emptied, with a warning naming what
+    differs (``f"the {what} in '<folder>' ... it is discarded and {restart}."``). Lineage recordings and
+    pretrainings (``experiments.stages.pretrain_checkpoint``) resume through it.
+
+    :param keys: the keys ``progress.json`` must hold (else :func:`~sb3_active.storage.read_json_file`'s error,
+        ``description`` naming the file and ``fix`` completing "delete the folder ... to")
+    :param stacklevel: the warning's, counted from this function
+    """
+    path = folder / PROGRESS_FILE
+    if not path.exists():
+        return None
+    saved = read_json_file(path, description, fix=f"delete the folder '{folder}' to {fix}.", keys=keys)
+    differs = sorted(k for k in {*saved["fingerprint"], *fingerprint}
+                     if saved["fingerprint"].get(k) != fingerprint.get(k))
+    if differs:
+        warnings.warn(f"the {what} in '{folder}' was made with other settings ({', '.join(differs)} differ): it is "
+                      f"discarded and {restart}.", stacklevel=stacklevel)
+        clear_checkpoint(folder)
+        return None
+    return saved
 
 
 def restored_arrays(saved: Mapping[str, Any], n_iterations: int, with_true: bool) -> tuple[np.ndarray, np.ndarray | None]:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import os
 import time
-import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -31,8 +30,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.utils import configure_logger
 
-from sb3_active.online.recording_checkpoint import clear_checkpoint
-from sb3_active.storage import atomic_write, atomic_write_json, read_json_file, to_jsonable
+from sb3_active.online.recording_checkpoint import matching_progress
+from sb3_active.storage import atomic_write, atomic_write_json, to_jsonable
 
 __all__ = ["CHECKPOINT_EVERY", "PretrainResume", "pretrain_checkpoint_dir", "pretrain_resumable"]
 
@@ -95,7 +94,9 @@ def pretrain_resumable(
         "schedule_steps": span,
     }, finite=True)
     resume = PretrainResume()
-    saved = _load_progress(folder, key)
+    saved = matching_progress(folder, key, ("fingerprint", "steps", "model", "rng"), what="pretraining checkpoint",
+                              description="a pretraining checkpoint", restart="pretraining starts over",
+                              fix="pretrain from the start")
     if saved is not None:
         loaded = type(model).load(folder / saved["model"], env=model.get_env(), device=model.device)
         loaded.tensorboard_log = model.tensorboard_log
@@ -120,21 +121,6 @@ def pretrain_resumable(
     finally:
         model._custom_logger = custom_logger
     return model, resume
-
-
-def _load_progress(folder: Path, key: Mapping[str, Any]) -> dict[str, Any] | None:
-    path = folder / "progress.json"
-    if not path.exists():
-        return None
-    saved = read_json_file(path, "a pretraining checkpoint", fix=f"delete the folder '{folder}' to pretrain from "
-                           "the start.", keys=("fingerprint", "steps", "model", "rng"))
-    differs = sorted(k for k in {*saved["fingerprint"], *key} if saved["fingerprint"].get(k) != key.get(k))
-    if differs:
-        warnings.warn(f"the pretraining checkpoint in '{folder}' was made with other settings ({', '.join(differs)} "
-                      "differ): it is discarded and pretraining starts over.", stacklevel=3)
-        clear_checkpoint(folder)
-        return None
-    return saved
 
 
 def _commit(folder: Path, key: Mapping[str, Any], model: OffPolicyAlgorithm, steps: int, rng: dict[str, Any],
