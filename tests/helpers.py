@@ -1,8 +1,11 @@
-"""What several test files share: the tiny Pendulum experiment's YAML and a pickle payload that proves it ran."""
+"""What several test files share: the tiny Pendulum experiment's YAML, a pickle payload that proves it ran, and a
+lineage stopped inside an iteration."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 
 def tiny_experiment_yaml(
@@ -47,3 +50,19 @@ class Planted:
 
     def __reduce__(self):
         return (Path.touch, (self.marker,))
+
+
+def stop_fine_tuning_at(monkeypatch: Any, iteration: int, exc: type[BaseException]) -> Callable[[], None]:
+    """Make ``Lineage.fine_tune`` raise ``exc`` when a lineage is about to fine-tune at ``iteration`` (a kill inside
+    a recording, as far as its job can tell); returns what puts the real ``fine_tune`` back."""
+    from sb3_active.online.lineage import Lineage
+
+    fine_tune = Lineage.fine_tune
+
+    def stopping(self, *args, **kwargs):
+        if self.iteration == iteration:
+            raise exc
+        return fine_tune(self, *args, **kwargs)
+
+    monkeypatch.setattr(Lineage, "fine_tune", stopping)
+    return lambda: monkeypatch.setattr(Lineage, "fine_tune", fine_tune)

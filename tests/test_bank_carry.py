@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import tiny_experiment_yaml
+from helpers import stop_fine_tuning_at, tiny_experiment_yaml
 
 from sb3_active.experiments.cli import main
 from sb3_active.selection.bank import CurveBank
@@ -164,21 +164,12 @@ def test_a_lineage_stopped_midway_resumes_at_its_last_finished_iteration(recorde
     pretraining's checkpoint (uncommitted: no candidate.json); the next run takes the pretrained model from there
     (no gradient step: the same weights), resumes the lineage at its checkpoint (the record says so), removes both,
     and the bank equals the one recorded in one go."""
-    from sb3_active.online.lineage import Lineage
-
     config, bank_a = recorded
     first = CurveBank.load(bank_a / "bank.json")
     (bank_a / "lineage_001.json").unlink()
     (bank_a / "bank.json").unlink()
     shutil.rmtree(bank_a.parent / "candidates" / "iql")
-    fine_tune = Lineage.fine_tune
-
-    def stopping(self, *args, **kwargs):
-        if self.iteration == 2:
-            raise Stop
-        return fine_tune(self, *args, **kwargs)
-
-    monkeypatch.setattr(Lineage, "fine_tune", stopping)
+    resume = stop_fine_tuning_at(monkeypatch, 2, Stop)
     assert main(bank_args(config, "a", "--pipeline")) != 0  # the job's failure, reported
     assert "job 'pretrain + record iql' failed" in capsys.readouterr().err
     partial = bank_a / "lineage_001.partial"
@@ -189,7 +180,7 @@ def test_a_lineage_stopped_midway_resumes_at_its_last_finished_iteration(recorde
     assert json.loads((pretrained / "pretrain.partial" / "progress.json").read_text())["steps"] == 20
     assert not (pretrained / "candidate.json").exists()
 
-    monkeypatch.setattr(Lineage, "fine_tune", fine_tune)
+    resume()
     assert main(bank_args(config, "a", "--pipeline")) == 0
     record = json.loads((bank_a / "lineage_001.json").read_text())
     assert record["resumed_at_iteration"] == 2 and not partial.exists()

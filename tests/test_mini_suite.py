@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import stop_fine_tuning_at
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -183,21 +184,27 @@ def test_an_unknown_live_rule_is_refused_before_anything_runs(capsys):
     assert "--live-rules: unknown rule(s) greedy; valid: active" in capsys.readouterr().err
 
 
+def _recorded_tiny_bank(tmp_path, monkeypatch, dataset: str):
+    """A 4-lineage IQL bank of a tiny InvertedPendulum dataset ``test/mini-suite/<dataset>``, recorded in work dir
+    ``w1`` by the driver: ``(driver, its options, results, carry, w1's options, the bank)``."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.setenv("SB3_ACTIVE_CACHE", str(tmp_path / "cache"))
+    driver = _driver()
+    small = ["--datasets", f"tiny=InvertedPendulum-v5:test/mini-suite/{dataset}:600", "--algos", "iql",
+             "--pretrain-steps", "20", "--n-iterations", "4", "--train-steps", "20", "--eval-steps", "30", "--net-arch",
+             "8,8", "--workers", "0"]
+    results, carry = tmp_path / "results", tmp_path / "carry"
+    first = [*small, "--work", str(tmp_path / "w1"), "--results", str(results), "--carry", str(carry)]
+    driver.main([*first, "--stages", "banks"])
+    return driver, small, results, carry, first, json.loads((results / "mini_suite_bank_tiny_seed0.json").read_text())
+
+
 @pytest.mark.timeout(600)
 def test_an_unfinished_bank_is_carried_to_another_work_dir(tmp_path, monkeypatch, capsys):
     """--stages carry saves the lineages recorded so far (stamped with their dataset), a work dir on another machine
     restores them and records only the rest; carried from another dataset, the bank says it mixes datasets and no
     live run is made; once the bank is in the results, its carried state is removed."""
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
-    monkeypatch.setenv("SB3_ACTIVE_CACHE", str(tmp_path / "cache"))
-    driver = _driver()
-    small = ["--datasets", "tiny=InvertedPendulum-v5:test/mini-suite/carry-v0:600", "--algos", "iql", "--pretrain-steps",
-             "20", "--n-iterations", "4", "--train-steps", "20", "--eval-steps", "30", "--net-arch", "8,8",
-             "--workers", "0"]
-    results, carry = tmp_path / "results", tmp_path / "carry"
-    first = [*small, "--work", str(tmp_path / "w1"), "--results", str(results), "--carry", str(carry)]
-    driver.main([*first, "--stages", "banks"])
-    full = json.loads((results / "mini_suite_bank_tiny_seed0.json").read_text())
+    driver, small, results, carry, first, full = _recorded_tiny_bank(tmp_path, monkeypatch, "carry-v0")
     # make it an unfinished bank: two of its four lineages recorded, nothing in the results yet
     bank_dir = tmp_path / "w1" / "runs" / "tiny" / "seed_0" / "bank"
     for name in ("bank.json", "lineage_002.json", "lineage_003.json"):
@@ -301,36 +308,19 @@ def test_the_jobs_in_flight_are_carried_and_resumed_in_another_work_dir(tmp_path
     new work dir restores them, pretrains nothing and resumes lineage 2 at its checkpoint, and the bank equals the
     one recorded in one go."""
     from sb3_active.experiments.cli import main as cli
-    from sb3_active.online.lineage import Lineage
 
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
-    monkeypatch.setenv("SB3_ACTIVE_CACHE", str(tmp_path / "cache"))
-    driver = _driver()
-    small = ["--datasets", "tiny=InvertedPendulum-v5:test/mini-suite/flight-v0:600", "--algos", "iql", "--pretrain-steps",
-             "20", "--n-iterations", "4", "--train-steps", "20", "--eval-steps", "30", "--net-arch", "8,8",
-             "--workers", "0"]
-    results, carry = tmp_path / "results", tmp_path / "carry"
-    first = [*small, "--work", str(tmp_path / "w1"), "--results", str(results), "--carry", str(carry)]
-    driver.main([*first, "--stages", "banks"])
-    full = json.loads((results / "mini_suite_bank_tiny_seed0.json").read_text())
+    driver, small, results, carry, first, full = _recorded_tiny_bank(tmp_path, monkeypatch, "flight-v0")
     seed_dir = tmp_path / "w1" / "runs" / "tiny" / "seed_0"
     names = [json.loads((seed_dir / "bank" / f"lineage_{i:03d}.json").read_text())["name"] for i in range(4)]
     for rec in ("bank.json", "lineage_002.json", "lineage_003.json"):
         (seed_dir / "bank" / rec).unlink()
     (results / "mini_suite_bank_tiny_seed0.json").unlink()
     shutil.rmtree(seed_dir / "candidates" / names[2])  # candidate 3 stays pretrained, its lineage unrecorded
-    fine_tune = Lineage.fine_tune
-
-    def stopping(self, *args, **kwargs):
-        if self.iteration == 2:
-            raise Stop
-        return fine_tune(self, *args, **kwargs)
-
-    monkeypatch.setattr(Lineage, "fine_tune", stopping)
+    resume = stop_fine_tuning_at(monkeypatch, 2, Stop)
     config = tmp_path / "w1" / "configs" / "tiny.yml"
     assert cli(["bank", str(config), "--run-dir", str(tmp_path / "w1" / "runs"), "--seed", "0", "--pipeline",
                 "--workers", "0", "--no-progress", "--lineages", "2"]) != 0
-    monkeypatch.setattr(Lineage, "fine_tune", fine_tune)
+    resume()
     assert (seed_dir / "bank" / "lineage_002.partial" / "progress.json").is_file()
 
     capsys.readouterr()
