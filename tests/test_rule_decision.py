@@ -104,3 +104,27 @@ def test_the_script_end_to_end_and_the_test_split_waits_for_its_banks(rd, tmp_pa
         rd.main(["--split", "test"])
     with pytest.raises(SystemExit, match="development split only"):
         rd.main(["--split", "test", "--extra-rules", "active_auto:ratio=4"])
+
+
+def test_the_default_rule_everywhere_is_the_committed_decisions_winner(tmp_path: Path, tiny_experiment_yaml) -> None:
+    """Issue 20, step 4: the default of ``ActiveO2O`` and of a config without ``rule:``, and the rule of every
+    shipped config, are the default ``rule_decision.py --split test`` wrote into the committed results."""
+    import inspect
+    import re
+
+    from sb3_active import ActiveO2O
+    from sb3_active.experiments.config import load_config
+    from sb3_active.selection.rules import DEFAULT_RULE
+
+    decided = json.loads((ROOT / "benchmarks" / "results" / "rule_decision_test.json").read_text())
+    assert decided["split"] == "test" and decided["decision"]["default"] == DEFAULT_RULE
+    assert inspect.signature(ActiveO2O.__init__).parameters["rule"].default == DEFAULT_RULE
+    no_rule = re.sub(r"^\s*rule: \S+\n", "", tiny_experiment_yaml, flags=re.MULTILINE)
+    assert no_rule != tiny_experiment_yaml
+    (tmp_path / "no_rule.yml").write_text(no_rule)
+    assert load_config(tmp_path / "no_rule.yml").rule == DEFAULT_RULE
+    shipped = sorted((ROOT / "zoo_configs").glob("*.yml")) + sorted((ROOT / "sb3_active" / "configs").glob("*.yml"))
+    assert len(shipped) >= 10
+    for path in shipped:
+        rules = re.findall(r"^\s*rule: (\S+)", path.read_text(), flags=re.MULTILINE)
+        assert rules == [DEFAULT_RULE], f"{path.name}: rule {rules}"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import pkgutil
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -21,9 +22,9 @@ ROOT = Path(__file__).parents[1]
 
 def _demo_yaml(tmp_path: Path, rule: str, rule_kwargs: str) -> Path:
     text = (ROOT / "zoo_configs" / "demo.yml").read_text()
-    text = text.replace("rule: active ", f"rule: {rule} ", 1).replace(
-        "  rule_kwargs:\n    window: 3\n", f"  rule_kwargs: {rule_kwargs}\n", 1
-    )
+    text, n = re.subn(r"^  rule: \S+", f"  rule: {rule}", text, count=1, flags=re.MULTILINE)
+    assert n == 1 and "  rule_kwargs:\n    window: 3\n" in text, "zoo_configs/demo.yml changed its rule lines"
+    text = text.replace("  rule_kwargs:\n    window: 3\n", f"  rule_kwargs: {rule_kwargs}\n", 1)
     path = tmp_path / "demo.yml"
     path.write_text(text)
     return path

@@ -70,7 +70,7 @@ def test_paper_grid_is_16_candidates_with_resolved_defaults():
             assert all(("learning_rate" in c.hyperparams) == ("actor_learning_rate" in c.hyperparams) for c in mine)
     assert config.budget == 1_000_000 and config.candidates[0].pretrain_steps == 200_000
     assert config.n_iterations == 200
-    assert config.rule == "active" and config.rule_kwargs == {"window": 3}
+    assert config.rule == "active_hedge" and config.rule_kwargs == {"window": 3}
     assert config.seeds == (0, 1, 2, 3)
 
 

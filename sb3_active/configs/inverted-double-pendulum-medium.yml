@@ -2,7 +2,8 @@
 # 4 algorithms (AWAC, IQL, Cal-QL, ReBRAC) x {default, half} batch size x {default, half} learning rate
 # = 16 candidates, each pretrained for 200 K gradient steps with the d3rlpy defaults, then a budget of
 # 1 M online transitions in iterations of 4 K training + 1 K evaluation transitions (N = 200), rule
-# "active" with window w = 3, four seeds.
+# "active_hedge" (the default, chosen on test banks: benchmarks/results/rule_decision.md; the paper's
+# "active" is `rule: active`) with window w = 3, four seeds.
 #
 #   sb3-active run zoo_configs/inverted-double-pendulum-medium.yml --behavior-policy PATH/InvertedDoublePendulum-v5/medium.zip
 #
@@ -35,7 +36,7 @@ inverted-double-pendulum-medium:
   budget: !!float 1e6
   train_steps: 4000
   eval_steps: 1000
-  rule: active
+  rule: active_hedge
   rule_kwargs:
     window: 3
   seeds: [0, 1, 2, 3]

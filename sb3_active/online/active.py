@@ -4,7 +4,7 @@
 
     from sb3_active import ActiveO2O
 
-    selector = ActiveO2O(models, env="Hopper-v5", rule="active", window=3, train_steps=4000,
+    selector = ActiveO2O(models, env="Hopper-v5", rule="active_hedge", window=3, train_steps=4000,
                          eval_steps=1000, run_dir="runs/hopper", tensorboard_log="runs/hopper/tb", seed=0)
     best_model = selector.learn(budget=1_000_000, progress_bar=True)
     selector.history   # one record per iteration
@@ -63,7 +63,7 @@ from sb3_active.online.rundir import (
     resolved_path,
     stored_path,
 )
-from sb3_active.selection.rules import RuleSpec, SelectionRule
+from sb3_active.selection.rules import DEFAULT_RULE, RuleSpec, SelectionRule
 from sb3_active.threads import learn_threads
 
 __all__ = ["ActiveO2O", "LineageError", "RunDirError", "record_curve_bank", "record_lineage"]
@@ -141,9 +141,11 @@ class ActiveO2O:
         builds its own copy); ``None``: the env of the models' offline data
     :param eval_env: the evaluation env, same forms; ``None``: the training env with its reset seed
         fixed to ``fixed_reset_seed`` (the paper's downstream task: a deterministic policy's value is exact)
-    :param rule: selection rule: a name of ``sb3_active.selection.RULES`` (any case: ``active``, ``ucb``,
-        ``active_commit``, ``fta``, ``fts``, ``best``, ``random``, ...), a ``RuleSpec`` or a rule instance
-    :param window: the forecast window ``w`` of ``active``/``ucb`` (``None``: the rule's default, 3)
+    :param rule: selection rule: a name of ``sb3_active.selection.RULES`` (any case: ``active_hedge``, ``active``,
+        ``ucb``, ``active_commit``, ``fta``, ``fts``, ``best``, ``random``, ...), a ``RuleSpec`` or a rule instance;
+        default ``active_hedge`` (``DEFAULT_RULE``: the winner on the test banks, docs/selection.md)
+    :param window: the forecast window ``w`` of ``active``, ``ucb`` and the ``active_*`` rules (``None``: the rule's
+        default, 3)
     :param train_steps: fine-tuning transitions per iteration
     :param eval_steps: evaluation transitions per iteration (a policy's value: the mean return of the
         episodes completed within them)
@@ -184,7 +186,7 @@ class ActiveO2O:
         models: Sequence[BaseAlgorithm] | Mapping[str, BaseAlgorithm],
         env: EnvLike | None = None,
         eval_env: EnvLike | None = None,
-        rule: str | RuleSpec | SelectionRule = "active",
+        rule: str | RuleSpec | SelectionRule = DEFAULT_RULE,
         window: int | None = None,
         train_steps: int = 4000,
         eval_steps: int = 1000,

@@ -21,7 +21,7 @@ One file holds one or more experiments; each top-level key is an experiment name
       budget: !!float 1e6                  # online transitions, training + evaluation
       train_steps: 4000                    # training transitions per iteration
       eval_steps: 1000                     # evaluation transitions per iteration
-      rule: active
+      rule: active_hedge
       rule_kwargs: {window: 3}
       seeds: [0, 1, 2, 3]                  # independent repetitions of the whole experiment
 

@@ -14,7 +14,7 @@ from sb3_active.experiments.config.schema import CollectRecipe, DatasetSpec, Exp
 from sb3_active.experiments.config.validate import Validator, device_problem
 from sb3_active.experiments.config.zoo_compat import parse_env_wrappers
 from sb3_active.selection.budget import check_budget
-from sb3_active.selection.rules import RULES, RuleSpec, SelectionRule, rule_parameters
+from sb3_active.selection.rules import DEFAULT_RULE, RULES, RuleSpec, SelectionRule, rule_parameters
 
 _TOP_KEYS = {
     "env_id": "Gymnasium env id the dataset was collected on and the policies are fine-tuned on",
@@ -97,7 +97,7 @@ def _parse_dataset(v: Validator, raw: Any) -> DatasetSpec:
 def _parse_rule(v: Validator, raw: Mapping[str, Any]) -> tuple[RuleSpec, SelectionRule]:
     """``rule`` and ``rule_kwargs`` as one :class:`RuleSpec` (the name any case, as ``ActiveO2O(rule=...)`` takes
     it), with the rule built once by the selection core to check the values (and the budget, by the caller)."""
-    rule = v.string("rule", raw.get("rule", "active"))
+    rule = v.string("rule", raw.get("rule", DEFAULT_RULE))
     if rule.lower() not in RULES:
         raise v.error("rule", f"unknown rule {rule!r}", ", ".join(sorted(RULES)))
     rule_kwargs = dict(v.mapping("rule_kwargs", raw.get("rule_kwargs") or {}))

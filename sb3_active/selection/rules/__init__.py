@@ -43,9 +43,10 @@ from sb3_active.selection.rules.ours import (
     pooled_noise,
 )
 from sb3_active.selection.rules.paper import ActiveRule, UCBRule, required_scale
-from sb3_active.selection.rules.registry import RULES, RuleSpec, make_rule, rule_parameters
+from sb3_active.selection.rules.registry import DEFAULT_RULE, RULES, RuleSpec, make_rule, rule_parameters
 
 __all__ = [
+    "DEFAULT_RULE",
     "RULES",
     "TIE_RTOL",
     "ActiveAutoRule",

@@ -26,7 +26,11 @@ from sb3_active.selection.rules.ours import (
 )
 from sb3_active.selection.rules.paper import ActiveRule, UCBRule
 
-__all__ = ["RULES", "RuleSpec", "make_rule", "rule_parameters"]
+__all__ = ["DEFAULT_RULE", "RULES", "RuleSpec", "make_rule", "rule_parameters"]
+
+#: The rule configs and ``ActiveO2O`` use when none is given: the winner of the decision fixed before its test
+#: banks were recorded (``benchmarks/results/rule_decision.md``, outcome in ``rule_decision_test.md``).
+DEFAULT_RULE = "active_hedge"
 
 #: Every rule by name, as configs spell it (``rule: active``).
 RULES: dict[str, type[SelectionRule]] = {
