@@ -959,7 +959,8 @@ def analyse(specs: list[DatasetSpec], args: argparse.Namespace, work: Path, resu
     banks: dict[str, list[Any]] = {}
     missing = []
     for spec in specs:
-        for seed in args.bank_seeds:
+        seeds = args.bank_seeds if args.analysis_banks is None else [s for n, s in args.analysis_banks if n == spec.name]
+        for seed in seeds:
             path = result_bank_path(results, args.tag, spec.name, seed)
             if path.is_file():
                 banks.setdefault(spec.name, []).append((seed, CurveBank.load(path)))
@@ -970,6 +971,7 @@ def analyse(specs: list[DatasetSpec], args: argparse.Namespace, work: Path, resu
     if not banks:
         say("no bank yet: nothing to analyse")
         return summary
+    plots: list[str] = []
     tables: dict[str, dict[str, dict[str, list[np.ndarray]]]] = {"full": {}, "budget75": {}, "window": {},
                                                                  "full16": {}}
     window_rules = {f"active w={w}": ("active", {"window": w}, False) for w in WINDOWS}
@@ -1026,13 +1028,16 @@ def analyse(specs: list[DatasetSpec], args: argparse.Namespace, work: Path, resu
                     for r in args.live_rules if r != STUDY_RULE
                 },
             })
-            plot_bank(bank, active, fta, results / f"{args.tag}_curves_{name}_seed{seed}.png", name, seed)
+            plot = results / f"{args.report}_curves_{name}_seed{seed}.png"
+            plot_bank(bank, active, fta, plot, name, seed)
+            plots.append(plot.name)
         summary["datasets"][name] = ds
     for key, table in tables.items():
         summary[key] = summarise(table)
     summary["paper_way"] = paper_way(tables, summary)
-    plot_scores(summary["full"], results / f"{args.tag}_scores.png",
+    plot_scores(summary["full"], results / f"{args.report}_scores.png",
                 f"normalized score, {args.subset_size}-candidate subsets (mean, 95 % CI)")
+    summary["plots"] = sorted([*plots, f"{args.report}_scores.png"])  # this analysis's own, not another report's
     return summary
 
 
@@ -1359,6 +1364,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="run directories and logs (large; not committed)")
     p.add_argument("--results", default=str(ROOT / "benchmarks" / "results"))
     p.add_argument("--tag", default="mini_suite", help="prefix of the result files")
+    p.add_argument("--analysis-banks", nargs="+", default=None, metavar="DATASET:SEED",
+                   help="analyse exactly these banks of --datasets (default: every dataset x --bank-seeds), e.g. the "
+                   "rule decision's test banks, whose seeds differ per dataset")
+    p.add_argument("--report", default=None, help="prefix of the analysis's files (.json, .md, plots; default "
+                   "--tag), to report other banks without overwriting the study's tables")
     p.add_argument("--notes", default="", help="text for a Notes section of the markdown (e.g. compute not "
                    "recorded by the driver)")
     args = p.parse_args(argv)
@@ -1368,6 +1378,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--subset-size must be at least 2")
     from sb3_active.selection.rules import RULES
 
+    args.report = args.report or args.tag
+    if args.analysis_banks is not None:
+        names = {DatasetSpec.parse(t).name for t in args.datasets}
+        pairs = []
+        for item in args.analysis_banks:
+            name, _, seed = item.rpartition(":")
+            if name not in names or not seed.isdigit():
+                p.error(f"--analysis-banks: {item!r} is not DATASET:SEED with DATASET one of --datasets "
+                        f"({', '.join(sorted(names))})")
+            pairs.append((name, int(seed)))
+        args.analysis_banks = pairs
     unknown = [r for r in args.live_rules if r not in RULES]
     if unknown:
         p.error(f"--live-rules: unknown rule(s) {', '.join(unknown)}; valid: {', '.join(sorted(RULES))}")
@@ -1407,15 +1428,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "dataset, BCa bootstrap over problems (scipy); overall, a stratified bootstrap over problems within "
             "datasets (rliable's protocol). Rules with an RNG (random, fts) are averaged over "
             f"{args.replay_seeds} replay seeds per problem.")
-        summary["plots"] = sorted(p.name for p in results.glob(f"{args.tag}_*.png"))
         summary["notes"] = args.notes
         command = "python benchmarks/mini_suite.py " + shlex.join(portable(argv if argv is not None else sys.argv[1:]))
         meta = machine_meta()
         summary["meta"] = {**meta, "command": command, "analysis_seconds": time.time() - t0}
         results.mkdir(parents=True, exist_ok=True)
-        (results / f"{args.tag}.json").write_text(json.dumps(summary, indent=1, default=_json_default) + "\n")
-        (results / f"{args.tag}.md").write_text(markdown(summary, command.strip(), meta))
-        say(f"wrote {results / (args.tag + '.md')}")
+        (results / f"{args.report}.json").write_text(json.dumps(summary, indent=1, default=_json_default) + "\n")
+        (results / f"{args.report}.md").write_text(markdown(summary, command.strip(), meta))
+        say(f"wrote {results / (args.report + '.md')}")
     return summary
 
 

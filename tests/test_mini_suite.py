@@ -72,6 +72,23 @@ def test_driver_end_to_end_and_resume(tmp_path, monkeypatch):
     compute = json.loads((work / "logs" / "tiny_bank_seed0.compute.json").read_text())
     assert compute["runs"] == 1 and compute["cpu_seconds"] > 0
 
+    # a report of chosen banks (the rule decision's test banks: one seed per dataset, not every seed of each) goes
+    # to its own files and leaves the study's untouched; a bank outside --datasets is refused before anything runs
+    edited = json.loads(bank_file.read_text())
+    edited["values"] = (np.asarray(edited["values"]) + 1.0).tolist()  # another bank of the same dataset: seed 1
+    (results / "mini_suite_bank_tiny_seed1.json").write_text(json.dumps(edited))
+    study_md = md
+    other = driver.main([*argv, "--stages", "analysis", "--bank-seeds", "0", "--analysis-banks", "tiny:1",
+                         "--report", "mini_suite_test"])
+    assert [b["seed"] for b in other["datasets"]["tiny"]["banks"]] == [1]
+    assert other["plots"] == ["mini_suite_test_curves_tiny_seed1.png", "mini_suite_test_scores.png"]
+    assert "mini_suite_bank_tiny_seed1.json" in (results / "mini_suite_test.md").read_text()
+    assert json.loads((results / "mini_suite_test.json").read_text())["datasets"]["tiny"]["banks"][0]["seed"] == 1
+    assert (results / "mini_suite.md").read_text() == study_md
+    with pytest.raises(SystemExit):
+        driver.parse_args([*argv, "--analysis-banks", "walker:0"])
+    (results / "mini_suite_bank_tiny_seed1.json").unlink()
+
     # resume: the bank exists, so nothing is recorded again; the live run is finished
     before = bank_file.read_bytes()
     summary2 = driver.main(argv)
