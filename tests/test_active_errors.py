@@ -11,7 +11,7 @@ from sb3_active import ActiveO2O
 from sb3_active.errors import LineageError
 from sb3_active.offline import TD3BC
 from sb3_active.selection.forecasting import forecast
-from sb3_active.selection.rules import make_rule
+from sb3_active.selection.rules import DEFAULT_RULE, make_rule
 
 
 def pendulum() -> gym.Env:
@@ -43,7 +43,7 @@ def test_budget_smaller_than_one_iteration_per_candidate(tmp_path):
         run_dir=tmp_path,
         pseudo_value=-1000.0,
     )
-    with pytest.raises(ValueError, match="too small for rule 'active' with 3 candidates"):
+    with pytest.raises(ValueError, match=f"too small for rule '{DEFAULT_RULE}' with 3 candidates"):  # the default
         selector.learn(budget=250)
     _nothing_spent(tmp_path)
     assert all(lineage.model.num_timesteps == 0 for lineage in selector.lineages)

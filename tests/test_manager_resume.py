@@ -11,6 +11,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -20,7 +21,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_active import ActiveO2O
-from sb3_active.callbacks import BudgetLedger
+from sb3_active.callbacks import BudgetLedger, SelectionCallback
 from sb3_active.errors import RunDirError
 from sb3_active.online.envs import resolve_env_factories
 from sb3_active.online.evaluation import EvaluationProtocol
@@ -379,3 +380,47 @@ def test_a_history_record_serialises_to_the_dict_every_run_dir_holds():
         assert again == record and list(again) == list(record)
     with pytest.raises(TypeError):
         HistoryRecord(**{k: v for k, v in old[0].items() if k != "timing"})
+
+
+class _SelectionInStateFile(BaseCallback):
+    """Appends the ``selection`` of ``state.json`` as the lineage starts training (its iteration's journal open)."""
+
+    def __init__(self, run_dir: Path, out: Path) -> None:
+        super().__init__()
+        self.run_dir, self.out = str(run_dir), str(out)
+
+    def _on_training_start(self) -> None:
+        selection = json.loads((Path(self.run_dir) / "state.json").read_text())["selection"]
+        with open(self.out, "a") as f:
+            f.write(json.dumps(selection) + "\n")
+
+    def _on_step(self) -> bool:
+        return True
+
+
+class _CommittedSelection(SelectionCallback):
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir, self.seen = run_dir, []
+
+    def on_run_start(self, run) -> None:
+        self.seen.append(json.loads((self.run_dir / "state.json").read_text())["selection"])
+
+    def on_iteration_end(self, run, record) -> None:
+        self.seen.append(json.loads((self.run_dir / "state.json").read_text())["selection"])
+
+
+@pytest.mark.parametrize("rule", ["active_hedge", "fts"])
+def test_while_an_iteration_runs_the_state_file_holds_the_selection_of_the_last_commit(script, tmp_path, rule):
+    """A kill inside an iteration resumes from ``state.json``, whose selection must be the one the iteration's
+    ``select`` started from: ``active_hedge`` counts its choices in the rule's memo and ``fts`` draws from the RNG
+    while selecting, so a state file written after ``select`` made a resumed run choose otherwise."""
+    _, module = script
+    run_dir, out = tmp_path / "run", tmp_path / "mid.jsonl"
+    committed = _CommittedSelection(run_dir)
+    selector = module.make_selector(run_dir, rule=rule, callbacks=[_SelectionInStateFile(run_dir, out), committed])
+    selector.learn(module.BUDGET)
+    selector.close()
+    during = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(during) == module.N and len(committed.seen) == module.N + 1
+    assert during == committed.seen[:-1]  # iteration k ran on the state iteration k - 1 committed
+    assert any(a != b for a, b in zip(committed.seen, committed.seen[1:]))  # the selection does move

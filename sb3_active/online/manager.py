@@ -22,6 +22,7 @@ delegated to the modules above.
 
 from __future__ import annotations
 
+import copy
 import os
 import time
 from collections.abc import Mapping, Sequence
@@ -118,6 +119,9 @@ class ActiveSelectionManager:
         self.commits = 0
         self.complete = False
         self._journal: Journal | None = None
+        #: the selection state as of the last commit (or load): what ``state.json`` holds while an iteration runs,
+        #: because the rule's ``select`` for it may already have changed its memo or drawn from its RNG
+        self._committed_selection: dict[str, Any] | None = None
         #: a finished iteration whose files found no space, kept in memory until :meth:`_persist` saves it
         self._pending: dict[str, Any] | None = None
         #: an iteration is spending transitions (its journal is open and not yet committed)
@@ -482,6 +486,7 @@ class ActiveSelectionManager:
             self.complete = bool(saved["complete"])
             self.pseudo_value = float(saved["pseudo_value"])
             self.state = SelectionState.from_dict(saved["selection"])
+            self._committed_selection = copy.deepcopy(saved["selection"])
             self.ledger = BudgetLedger.from_dict(saved["ledger"])
             self.history = list(saved["history"])
             self.best_record = saved["best"]
@@ -533,11 +538,13 @@ class ActiveSelectionManager:
     def _commit(self) -> None:
         """Make everything written so far the run's state (``state.json``), then drop stale files."""
         self.commits += 1
+        saved = self._state_dict()
         try:
-            self.files.write_state(self._state_dict())
+            self.files.write_state(saved)
         except BaseException:
             self.commits -= 1  # not committed: the journal still names this commit as its base
             raise
+        self._committed_selection = copy.deepcopy(saved["selection"])
         self.files.write_history(self.history)
         keep_best = None if self.best_record is None else self.best_record["file"]
         self.files.drop_stale_files(keep_best, self.manifests, [lineage.dirname for lineage in self.lineages])
@@ -569,7 +576,12 @@ class ActiveSelectionManager:
         # state.json records the plan too (not a commit), before anything is spent: if inflight.json is lost
         # or deleted, resume still knows an iteration started and charges its whole planned cost
         self.inflight = self._journal.plan()
-        self.files.write_state(self._state_dict())
+        planned = self._state_dict()
+        if self._committed_selection is not None:
+            # the selection as it was before this iteration's select(): a resume selects again from there, so a
+            # rule's memo (active_commit's counters) or RNG (fts, random) must not carry this select's changes
+            planned["selection"] = self._committed_selection
+        self.files.write_state(planned)
         self.ledger.listeners.append(self._journal.listener)
 
     def _journal_mark_exact(self) -> None:
