@@ -25,7 +25,7 @@ _TOP_KEYS = {
     "train_steps": "training transitions per iteration",
     "eval_steps": "evaluation transitions per iteration",
     "eval_episodes": "evaluate by episodes instead of transitions (null = by transitions)",
-    "rule": "selection rule name",
+    "rule": f"selection rule name (default {DEFAULT_RULE}, docs/selection.md)",
     "rule_kwargs": "the rule's parameters",
     "seeds": "list of experiment seeds (independent repetitions)",
     "fixed_reset_seed": "reset seed of the downstream task (null = stochastic starts)",
