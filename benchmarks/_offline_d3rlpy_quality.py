@@ -16,11 +16,19 @@ with the same seeds. Prints one ``@@RESULT {json}`` line with the timing.
 ``SETTINGS``: ``defaults`` (d3rlpy's config defaults, as above) or ``reproduction``: the settings of
 d3rlpy's own reproduction script, ``reproductions/offline/<algo>.py`` (only ReBRAC so far:
 ``REPRODUCTION``). ``SEED`` (default 0) seeds torch and numpy.
+
+Resumable: at every checkpoint the whole training state (d3rlpy's ``save_model``: networks, target networks
+and optimizers; the gradient-step counter; the torch and numpy RNG streams d3rlpy samples batches and
+noise from; the seconds spent) goes to ``POLICY_STEM_state.pt``, and its fingerprint (dataset file, algo,
+hidden units, settings, seed) to ``POLICY_STEM_state.json``, replaced atomically. A stopped run started
+again goes on from there, to the same weights as one uninterrupted run; so does a longer run of the same
+fingerprint (a 100 K run continues a finished 20 K one). A state of other settings is ignored.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 
@@ -103,18 +111,72 @@ def main(
 
     build_scalers_with_transition_picker(model, dataset)  # what fit() does first (the observation scaler)
     model.build_with_dataset(dataset)
+    fingerprint = {
+        "dataset": os.path.basename(dataset_path),
+        "dataset_bytes": os.path.getsize(dataset_path),
+        "algo": algo,
+        "hidden": list(hidden) if hidden else None,
+        "settings": settings,
+        "seed": seed,
+        "d3rlpy": d3rlpy.__version__,
+    }
+    done, spent = _resume(model, policy_path, fingerprint, steps)
+    resumed_at = done
     t0 = time.perf_counter()
-    done = 0
     saved = []
     for target in sorted(set(checkpoints) | {steps}):
+        path = f"{policy_path}_{target}.pt"
+        if target <= done:  # a resumed run: this checkpoint's policy was saved before the stop
+            if os.path.exists(path):
+                saved.append({"steps": target, "path": path})
+            continue
         for _ in range(target - done):
             model.update(dataset.sample_transition_batch(config.batch_size))
         done = target
-        path = f"{policy_path}_{done}.pt"
         model.save_policy(path)
         saved.append({"steps": done, "path": path})
-    seconds = time.perf_counter() - t0
-    print("@@RESULT " + json.dumps({"seconds": seconds, "steps": steps, "policies": saved}), flush=True)
+        _save_state(model, policy_path, fingerprint, done, spent + time.perf_counter() - t0)
+    seconds = spent + time.perf_counter() - t0
+    print("@@RESULT " + json.dumps({"seconds": seconds, "steps": steps, "policies": saved, "resumed_at_step": resumed_at}), flush=True)
+
+
+def _save_state(model, policy_path: str, fingerprint: dict, done: int, seconds: float) -> None:
+    """The training state after ``done`` gradient steps; the JSON, written last, is the commit point."""
+    import numpy as np
+    import torch
+
+    state = f"{policy_path}_state.pt"
+    model.save_model(state + ".tmp")
+    os.replace(state + ".tmp", state)
+    rng = {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}
+    torch.save(rng, f"{policy_path}_rng.pt.tmp")
+    os.replace(f"{policy_path}_rng.pt.tmp", f"{policy_path}_rng.pt")
+    meta = {"fingerprint": fingerprint, "steps": done, "grad_step": int(model.grad_step), "seconds": seconds}
+    with open(f"{policy_path}_state.json.tmp", "w") as f:
+        json.dump(meta, f)
+    os.replace(f"{policy_path}_state.json.tmp", f"{policy_path}_state.json")
+
+
+def _resume(model, policy_path: str, fingerprint: dict, steps: int) -> tuple[int, float]:
+    """Load the saved state of this run when there is one (at most ``steps`` done); return (steps, seconds)."""
+    import numpy as np
+    import torch
+
+    meta_path = f"{policy_path}_state.json"
+    if not os.path.exists(meta_path):
+        return 0, 0.0
+    with open(meta_path) as f:
+        meta = json.load(f)
+    if meta.get("fingerprint") != fingerprint or meta["steps"] > steps:
+        print(f"@@IGNORED state {meta_path}: other settings or more steps than {steps}", flush=True)
+        return 0, 0.0
+    model.load_model(f"{policy_path}_state.pt")
+    model._grad_step = int(meta["grad_step"])  # the actor's every-2-steps schedule reads it
+    rng = torch.load(f"{policy_path}_rng.pt", weights_only=False)
+    torch.set_rng_state(rng["torch"])
+    np.random.set_state(rng["numpy"])
+    print(f"@@RESUMED at step {meta['steps']}", flush=True)
+    return int(meta["steps"]), float(meta["seconds"])
 
 
 if __name__ == "__main__":

@@ -18,7 +18,11 @@ seeds both sides. Each of these gets its own run file.
 Resumable: one JSON per algorithm × dataset in
 ``benchmarks/results/offline_quality_runs/``; finished ones (same steps, episodes,
 seed) are skipped. The table ``benchmarks/results/offline_quality.{md,json}`` is
-rebuilt from all run files after every run (``--table-only``: just rebuild it).
+rebuilt from all run files after every run (``--table-only``: just rebuild it). d3rlpy's side
+also resumes mid-run: its training state at every ``--evals`` checkpoint is kept in
+``benchmarks/work/`` (``_offline_d3rlpy_quality.py``), so the same command, started again, goes on
+from the last checkpoint to the same weights; a longer run of the same settings continues a shorter
+one (100 K after 20 K).
 
 Usage::
 
@@ -182,7 +186,10 @@ def run_reference(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[
             str(npz),
             algo,
             str(args.steps),
-            str(work / f"quality_{slug}_{algo}_d3rlpy"),
+            # one stem per run's settings: its checkpoints' policies and resumable state (a longer run of the same
+            # settings continues a shorter one's training; concurrent seeds do not overwrite each other)
+            str(work / f"quality_{slug}_{algo}{'_net' + args.net_arch.replace(',', 'x') if args.net_arch else ''}"
+                f"_{args.reference_settings}_seed{args.seed}_d3rlpy"),
             ",".join(map(str, checkpoints)),
             args.net_arch or "",
             args.reference_settings,
@@ -231,7 +238,8 @@ def run_reference(dataset_id: str, algo: str, args: argparse.Namespace) -> dict[
         "normalized_vs_dataset": 100.0 * (final["mean_return"] - random_return) / denominator
         if denominator
         else None,
-        "pretrain_seconds": reply["seconds"],
+        "pretrain_seconds": reply["seconds"],  # with a resumed run's earlier seconds
+        "resumed_at_step": reply.get("resumed_at_step", 0),  # 0: trained in one go
         "steps_per_second": args.steps / reply["seconds"] if reply["seconds"] else None,
         "load_average": os.getloadavg(),
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
