@@ -212,6 +212,8 @@ def label(run: dict[str, Any]) -> str:
     if run["algorithm"] == "rebrac" and "model_settings" not in run:  # recorded before issue 23
         return f"{name} ({run['recipe']} recipe of issue 9: LayerNorm critic only)"
     text = f"{name} ({run['recipe']} recipe)"
+    if run["algorithm"] == "rebrac":  # issue 23's runs differ by their pretraining length
+        text = f"{name} ({run['recipe']} recipe, {run['pretrain_steps'] // 1000}K pretraining steps)"
     if not run.get("finished"):
         text += f" [unfinished: {run['online_transitions'][-1]} of {run['online_steps']} online transitions]"
     return text
@@ -400,13 +402,51 @@ def rebrac_paper_findings(runs: list[dict[str, Any]]) -> list[str]:
         missing.append(STUDY_COMMAND.format(seed=0, more=" --pretrain-steps 100000"))
     if (0, 100_000) not in done_ref:
         missing.append(REFERENCE_COMMAND.format(steps=100_000, seed=0))
+    out += rebrac_paper_verdict(ours, reference)
     if missing:
+        rates = [r["pretrain_seconds"] / r["pretrain_steps"] for r in ours if r["pretrain_steps"] >= 20_000]
+        rates += [r["pretrain_seconds"] / r["steps"] for r in reference if r["steps"] >= 20_000]
+        cost = (
+            f"at the {1000 * min(rates):.0f}-{1000 * max(rates):.0f} ms per 3 x 256 step at batch 1024 measured in "
+            f"the 20 K runs, one core per run, a 100 K pretraining takes {100_000 * min(rates) / 3600:.1f}-"
+            f"{100_000 * max(rates) / 3600:.1f} h"
+            if rates
+            else "about 0.1-0.2 s per 3 x 256 step at batch 1024 on a shared core"
+        )
         out += [
             "",
-            "Not run (2 CPU cores shared with other jobs: about 0.1-0.2 s per 3 x 256 step at batch 1024, so the "
-            "study ran at 5 K pretraining steps; these commands complete it at the issue's 20 K / 100 K): "
-            + "; ".join(f"`{c}`" for c in missing),
+            f"Not run yet ({cost}; each command resumes from its last checkpoint if the machine keeps "
+            "`benchmarks/work/`): " + "; ".join(f"`{c}`" for c in missing),
         ]
+    return out
+
+
+def rebrac_paper_verdict(ours: list[dict[str, Any]], reference: list[dict[str, Any]]) -> list[str]:
+    """Does ``recipe="paper"`` work? Ours beside d3rlpy's reproduction at the same pretraining length, and the
+    online phase's gain (mean of the last two evaluations minus the pretrained return), per seed."""
+    out = []
+    for steps in sorted({r["pretrain_steps"] for r in ours if r.get("finished")}):
+        if steps < 20_000:
+            continue
+        mine = [r for r in ours if r.get("finished") and r["pretrain_steps"] == steps]
+        theirs = {r["seed"]: r["mean_return"] for r in reference if r["steps"] == steps}
+        pre = {r["seed"]: r["mean_returns"][0] for r in mine}
+        late = {r["seed"]: float(np.mean(r["mean_returns"][-2:])) for r in mine}
+        seeds = sorted(pre)
+        gains = ", ".join(f"seed {s}: {pre[s]:.0f} -> {late[s]:.0f} ({late[s] - pre[s]:+.0f})" for s in seeds)
+        text = (
+            f"- **Verdict at {steps // 1000} K pretraining steps ({len(seeds)} seed(s), 10 episodes per point).** "
+            f"Fine-tuning, pretrained -> mean of the last two evaluations: {gains}."
+        )
+        both = [s for s in seeds if s in theirs]
+        if both:
+            diffs = [pre[s] - theirs[s] for s in both]
+            text += (
+                " Pretrained, ours minus d3rlpy's reproduction at the same steps and seed: "
+                + ", ".join(f"seed {s}: {d:+.0f}" for s, d in zip(both, diffs, strict=True))
+                + f" (ours {np.mean([pre[s] for s in both]):.0f}, d3rlpy {np.mean([theirs[s] for s in both]):.0f})."
+            )
+        out.append(text)
     return out
 
 
