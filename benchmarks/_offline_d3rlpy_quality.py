@@ -17,7 +17,7 @@ with the same seeds. Prints one ``@@RESULT {json}`` line with the timing.
 d3rlpy's own reproduction script, ``reproductions/offline/<algo>.py`` (only ReBRAC so far:
 ``REPRODUCTION``). ``SEED`` (default 0) seeds torch and numpy.
 
-Resumable: at every checkpoint the whole training state (d3rlpy's ``save_model``: networks, target networks
+Resumable: at every checkpoint and every ``STATE_EVERY`` steps the whole training state (d3rlpy's ``save_model``: networks, target networks
 and optimizers; the gradient-step counter; the torch and numpy RNG streams d3rlpy samples batches and
 noise from; the seconds spent) goes to ``POLICY_STEM_state.pt``, and its fingerprint (dataset file, algo,
 hidden units, settings, seed) to ``POLICY_STEM_state.json``, replaced atomically. A stopped run started
@@ -33,6 +33,9 @@ import sys
 import time
 
 from _offline_d3rlpy_side import _configs
+
+#: gradient steps between two saves of the training state (besides every checkpoint): what a stop can lose
+STATE_EVERY = 5000
 from _offline_synthetic import load_npz
 
 
@@ -76,6 +79,7 @@ def main(
     hidden: list[int] | None = None,
     settings: str = "defaults",
     seed: int = 0,
+    state_every: int = STATE_EVERY,
 ) -> None:
     import dataclasses
 
@@ -130,9 +134,13 @@ def main(
             if os.path.exists(path):
                 saved.append({"steps": target, "path": path})
             continue
-        for _ in range(target - done):
-            model.update(dataset.sample_transition_batch(config.batch_size))
-        done = target
+        while done < target:  # the training state is also kept every ``state_every`` steps between checkpoints
+            chunk = min(target, (done // state_every + 1) * state_every) - done
+            for _ in range(chunk):
+                model.update(dataset.sample_transition_batch(config.batch_size))
+            done += chunk
+            if done < target:
+                _save_state(model, policy_path, fingerprint, done, spent + time.perf_counter() - t0)
         model.save_policy(path)
         saved.append({"steps": done, "path": path})
         _save_state(model, policy_path, fingerprint, done, spent + time.perf_counter() - t0)
