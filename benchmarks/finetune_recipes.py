@@ -418,6 +418,13 @@ def rebrac_paper_findings(runs: list[dict[str, Any]]) -> list[str]:
             f"Not run yet ({cost}; each command resumes from its last checkpoint if the machine keeps "
             "`benchmarks/work/`): " + "; ".join(f"`{c}`" for c in missing),
         ]
+        carried = sorted(p.name for p in (RESULTS / "carry").glob("issue23*") if p.is_dir())
+        if carried:
+            out.append("")
+            out.append(
+                "In flight, their training state carried across a session's end (how to go on: the README there): "
+                + ", ".join(f"`benchmarks/results/carry/{name}/`" for name in carried)
+            )
     return out
 
 
