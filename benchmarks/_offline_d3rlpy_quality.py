@@ -17,8 +17,8 @@ with the same seeds. Prints one ``@@RESULT {json}`` line with the timing.
 d3rlpy's own reproduction script, ``reproductions/offline/<algo>.py`` (only ReBRAC so far:
 ``REPRODUCTION``). ``SEED`` (default 0) seeds torch and numpy.
 
-Resumable: at every checkpoint and every ``STATE_EVERY`` steps the whole training state (d3rlpy's ``save_model``: networks, target networks
-and optimizers; the gradient-step counter; the torch and numpy RNG streams d3rlpy samples batches and
+Resumable: at every checkpoint and every ``STATE_EVERY`` steps the whole training state (d3rlpy's
+``save_model``: networks, target networks and optimizers; the gradient-step counter; the torch and numpy RNG streams d3rlpy samples batches and
 noise from; the seconds spent) goes to ``POLICY_STEM_state.pt``, and its fingerprint (dataset file, algo,
 hidden units, settings, seed) to ``POLICY_STEM_state.json``, replaced atomically. A stopped run started
 again goes on from there, to the same weights as one uninterrupted run; so does a longer run of the same
@@ -33,10 +33,10 @@ import sys
 import time
 
 from _offline_d3rlpy_side import _configs
+from _offline_synthetic import load_npz
 
 #: gradient steps between two saves of the training state (besides every checkpoint): what a stop can lose
 STATE_EVERY = 5000
-from _offline_synthetic import load_npz
 
 
 def reproduction_options(algo: str, dataset_name: str) -> dict:

@@ -19,7 +19,7 @@ Resumable: one JSON per algorithm × dataset in
 ``benchmarks/results/offline_quality_runs/``; finished ones (same steps, episodes,
 seed) are skipped. The table ``benchmarks/results/offline_quality.{md,json}`` is
 rebuilt from all run files after every run (``--table-only``: just rebuild it). d3rlpy's side
-also resumes mid-run: its training state at every ``--evals`` checkpoint is kept in
+also resumes mid-run: its training state at every ``--evals`` checkpoint and every 5,000 steps is kept in
 ``benchmarks/work/`` (``_offline_d3rlpy_quality.py``), so the same command, started again, goes on
 from the last checkpoint to the same weights; a longer run of the same settings continues a shorter
 one (100 K after 20 K).
