@@ -211,9 +211,9 @@ def label(run: dict[str, Any]) -> str:
         return name
     if run["algorithm"] == "rebrac" and "model_settings" not in run:  # recorded before issue 23
         return f"{name} ({run['recipe']} recipe of issue 9: LayerNorm critic only)"
-    text = f"{name} ({run['recipe']} recipe)"
-    if run["algorithm"] == "rebrac":  # issue 23's runs differ by their pretraining length
-        text = f"{name} ({run['recipe']} recipe, {run['pretrain_steps'] // 1000}K pretraining steps)"
+    # issue 23's ReBRAC runs differ by their pretraining length
+    length = f", {run['pretrain_steps'] // 1000}K pretraining steps" if run["algorithm"] == "rebrac" else ""
+    text = f"{name} ({run['recipe']} recipe{length})"
     if not run.get("finished"):
         text += f" [unfinished: {run['online_transitions'][-1]} of {run['online_steps']} online transitions]"
     return text
@@ -408,7 +408,7 @@ def rebrac_paper_findings(runs: list[dict[str, Any]]) -> list[str]:
         rates += [r["pretrain_seconds"] / r["steps"] for r in reference if r["steps"] >= 20_000]
         cost = (
             f"at the {1000 * min(rates):.0f}-{1000 * max(rates):.0f} ms per 3 x 256 step at batch 1024 measured in "
-            f"the 20 K runs, one core per run, a 100 K pretraining takes {100_000 * min(rates) / 3600:.1f}-"
+            f"the runs of 20 K steps or more, one core per run, a 100 K pretraining takes {100_000 * min(rates) / 3600:.1f}-"
             f"{100_000 * max(rates) / 3600:.1f} h"
             if rates
             else "about 0.1-0.2 s per 3 x 256 step at batch 1024 on a shared core"
@@ -442,7 +442,8 @@ def rebrac_paper_verdict(ours: list[dict[str, Any]], reference: list[dict[str, A
         seeds = sorted(pre)
         gains = ", ".join(f"seed {s}: {pre[s]:.0f} -> {late[s]:.0f} ({late[s] - pre[s]:+.0f})" for s in seeds)
         text = (
-            f"- **Verdict at {steps // 1000} K pretraining steps ({len(seeds)} seed(s), 10 episodes per point).** "
+            f"- **Verdict at {steps // 1000} K pretraining steps ({len(seeds)} seed(s), "
+            f"{'/'.join(sorted({str(r['episodes']) for r in mine}))} episodes per point).** "
             f"Fine-tuning, pretrained -> mean of the last two evaluations: {gains}."
         )
         both = [s for s in seeds if s in theirs]
