@@ -392,16 +392,14 @@ def rebrac_paper_findings(runs: list[dict[str, Any]]) -> list[str]:
             f"(dataset metadata); the earlier runs (offline_quality's other rows, this file's other curves) had a "
             f"build with {', '.join(map(str, sorted(older))) or 'the same'}: compare these rows with each other."
         )
-    done_ours = {r["seed"] for r in ours if r.get("finished") and r["pretrain_steps"] == 20_000}
+    done_ours = {(r["seed"], r["pretrain_steps"]) for r in ours if r.get("finished")}
     done_ref = {(r["seed"], r["steps"]) for r in reference}
-    missing = [STUDY_COMMAND.format(seed=s, more="") for s in STUDY_SEEDS if s not in done_ours]
-    missing += [
-        REFERENCE_COMMAND.format(steps=20_000, seed=s) for s in STUDY_SEEDS if (s, 20_000) not in done_ref
-    ]
-    if not any(r["pretrain_steps"] == 100_000 for r in ours):
-        missing.append(STUDY_COMMAND.format(seed=0, more=" --pretrain-steps 100000"))
-    if (0, 100_000) not in done_ref:
-        missing.append(REFERENCE_COMMAND.format(steps=100_000, seed=0))
+    missing = []
+    for steps, more in ((20_000, ""), (100_000, " --pretrain-steps 100000")):  # issue 23: both lengths, 2 seeds
+        missing += [STUDY_COMMAND.format(seed=s, more=more) for s in STUDY_SEEDS if (s, steps) not in done_ours]
+        missing += [
+            REFERENCE_COMMAND.format(steps=steps, seed=s) for s in STUDY_SEEDS if (s, steps) not in done_ref
+        ]
     out += rebrac_paper_verdict(ours, reference)
     if missing:
         rates = [r["pretrain_seconds"] / r["pretrain_steps"] for r in ours if r["pretrain_steps"] >= 20_000]
