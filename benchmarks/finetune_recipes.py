@@ -402,11 +402,21 @@ def rebrac_paper_findings(runs: list[dict[str, Any]]) -> list[str]:
         ]
     out += rebrac_paper_verdict(ours, reference)
     if missing:
-        rates = [r["pretrain_seconds"] / r["pretrain_steps"] for r in ours if r["pretrain_steps"] >= 20_000]
-        rates += [r["pretrain_seconds"] / r["steps"] for r in reference if r["steps"] >= 20_000]
+        # wall time per step of the runs trained in one go (a resumed run's seconds include its pauses and the
+        # periods it shared a core)
+        rates = [
+            r["pretrain_seconds"] / r["pretrain_steps"]
+            for r in ours
+            if r["pretrain_steps"] >= 20_000 and not r.get("pretrain_resumed_at_step")
+        ]
+        rates += [
+            r["pretrain_seconds"] / r["steps"]
+            for r in reference
+            if r["steps"] >= 20_000 and not r.get("resumed_at_step")
+        ]
         cost = (
             f"at the {1000 * min(rates):.0f}-{1000 * max(rates):.0f} ms per 3 x 256 step at batch 1024 measured in "
-            f"the runs of 20 K steps or more, one core per run, a 100 K pretraining takes {100_000 * min(rates) / 3600:.1f}-"
+            f"the runs of 20 K steps or more trained in one go, one core per run, a 100 K pretraining takes {100_000 * min(rates) / 3600:.1f}-"
             f"{100_000 * max(rates) / 3600:.1f} h"
             if rates
             else "about 0.1-0.2 s per 3 x 256 step at batch 1024 on a shared core"
@@ -502,7 +512,11 @@ def summarise(args: argparse.Namespace, command: str) -> None:
         lines.append(f"- {label(r)} (seed {r['seed']}): {pts}")
     lines += ["", "Machine load:", ""]
     for r in runs:
-        lines.append(f"- {label(r)}: start `{r['uptime_start']}`; end `{r.get('uptime_end', 'n/a')}`")
+        resumed = r.get("pretrain_resumed_at_step")
+        note = f" (the invocation that resumed pretraining at step {resumed}; earlier ones' load is in benchmarks/README.md)"
+        lines.append(
+            f"- {label(r)}: start `{r['uptime_start']}`; end `{r.get('uptime_end', 'n/a')}`" + (note if resumed else "")
+        )
     (RESULTS / "finetune_recipes.md").write_text("\n".join(lines) + "\n")
     try:
         import matplotlib
